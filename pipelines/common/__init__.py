@@ -1,0 +1,1 @@
+"""Infrastructure shared by every stage: errors, atomic files, stage records, console."""

@@ -1,0 +1,74 @@
+"""One rich console for the whole tool, and the progress bar every long loop uses."""
+
+from __future__ import annotations
+
+import logging
+
+from rich.console import Console
+from rich.text import Text
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    ProgressColumn,
+    TaskProgressColumn,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+
+# Status and tables go to stderr so that stdout stays clean for piping.
+console = Console(stderr=True, highlight=False)
+log = logging.getLogger("scatter_recon")
+
+_verbosity = 0
+
+
+def set_verbosity(level: int) -> None:
+    """-q → -1, default 0, -v → 1, -vv → 2."""
+    global _verbosity
+    _verbosity = level
+    console.quiet = level < 0
+    logging.basicConfig(level=logging.DEBUG if level >= 2 else logging.INFO if level >= 1 else logging.WARNING)
+
+
+def verbosity() -> int:
+    return _verbosity
+
+
+def info(message: str) -> None:
+    console.print(message)
+
+
+def warn(message: str) -> None:
+    # Warnings are shown even with -q.
+    quiet = console.quiet
+    console.quiet = False
+    console.print(f"[yellow]warning:[/yellow] {message}")
+    console.quiet = quiet
+
+
+class RateColumn(ProgressColumn):
+    """Items per second (rich's own speed column counts bytes)."""
+
+    def render(self, task) -> Text:
+        speed = task.finished_speed or task.speed
+        return Text("-- it/s" if speed is None else f"{speed:.2f} it/s", style="progress.data.speed")
+
+
+def progress(*extra_columns) -> Progress:
+    """A progress bar with count, rate and ETA (``with progress() as p: t = p.add_task(...)``)."""
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TaskProgressColumn(),
+        RateColumn(),
+        *extra_columns,
+        TimeElapsedColumn(),
+        TextColumn("eta"),
+        TimeRemainingColumn(),
+        console=console,
+        transient=False,
+        disable=console.quiet,
+    )

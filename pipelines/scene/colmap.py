@@ -1,0 +1,155 @@
+"""The one adapter between scatter-recon and pycolmap's model classes.
+
+Conventions, fixed here: poses are COLMAP's ``cam_from_world`` (world-to-camera), camera axes are
+OpenCV's (x right, y down, z forward), pixel (0, 0) is the *corner* of the top-left pixel (so the centre
+of pixel (i, j) is at (j + 0.5, i + 0.5)), as in COLMAP.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..common.errors import UserError
+
+MODEL_FILES = ("cameras", "images", "points3D")
+PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
+
+
+def model_format(sparse_dir: Path) -> str:
+    """'bin' or 'txt', or a UserError naming the missing files."""
+    sparse_dir = Path(sparse_dir)
+    if not sparse_dir.is_dir():
+        raise UserError("COLMAP model folder not found", sparse_dir)
+    for ext in ("bin", "txt"):
+        if all((sparse_dir / f"{name}.{ext}").is_file() for name in MODEL_FILES):
+            return ext
+    have = sorted(p.name for p in sparse_dir.iterdir() if p.is_file())
+    missing_bin = [f"{n}.bin" for n in MODEL_FILES if not (sparse_dir / f"{n}.bin").is_file()]
+    missing_txt = [f"{n}.txt" for n in MODEL_FILES if not (sparse_dir / f"{n}.txt").is_file()]
+    missing = missing_bin if len(missing_bin) <= len(missing_txt) else missing_txt
+    raise UserError(
+        f"incomplete COLMAP model: missing {', '.join(missing)} (found: {', '.join(have) or 'nothing'})",
+        sparse_dir,
+    )
+
+
+def read_model(sparse_dir: Path):
+    """Read a COLMAP model (bin or txt) with pycolmap; any failure is a one-line UserError."""
+    import pycolmap
+
+    sparse_dir = Path(sparse_dir)
+    fmt = model_format(sparse_dir)
+    try:
+        rec = pycolmap.Reconstruction()
+        if fmt == "bin":
+            rec.read_binary(str(sparse_dir))
+        else:
+            rec.read_text(str(sparse_dir))
+    except Exception as exc:  # pycolmap raises RuntimeError/ValueError with multi-line text
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise UserError(f"unreadable COLMAP {fmt} model ({first})", sparse_dir) from None
+    if rec.num_images() == 0:
+        raise UserError("COLMAP model holds no images", sparse_dir)
+    return rec
+
+
+def cam_from_world(image) -> np.ndarray:
+    """[4, 4] world-to-camera matrix of a pycolmap image (a method in pycolmap ≥ 3.12, a property before)."""
+    pose = image.cam_from_world
+    if callable(pose):
+        pose = pose()
+    mat = np.eye(4)
+    mat[:3, :4] = np.asarray(pose.matrix(), dtype=np.float64)
+    return mat
+
+
+def is_registered(image) -> bool:
+    has_pose = getattr(image, "has_pose", None)
+    if has_pose is None:
+        return bool(getattr(image, "registered", True))
+    return bool(has_pose() if callable(has_pose) else has_pose)
+
+
+def intrinsics(camera) -> np.ndarray:
+    """[3, 3] K of a pinhole-type camera (PINHOLE or SIMPLE_PINHOLE)."""
+    if camera.model_name not in PINHOLE_MODELS:
+        raise ValueError(f"camera {camera.camera_id} is {camera.model_name}, not a pinhole model")
+    K = np.asarray(camera.calibration_matrix(), dtype=np.float64)
+    return K
+
+
+@dataclass(frozen=True)
+class View:
+    """One registered image of a pinhole model."""
+
+    name: str
+    image_id: int
+    K: np.ndarray  # [3, 3]
+    cam_from_world: np.ndarray  # [4, 4]
+    width: int
+    height: int
+
+    @property
+    def center(self) -> np.ndarray:  # [3] camera centre in world coordinates
+        R, t = self.cam_from_world[:3, :3], self.cam_from_world[:3, 3]
+        return -R.T @ t
+
+
+def views(rec) -> list[View]:
+    """Registered images of a pinhole model, sorted by name."""
+    out = []
+    for image_id, image in rec.images.items():
+        if not is_registered(image):
+            continue
+        cam = rec.cameras[image.camera_id]
+        out.append(
+            View(
+                name=image.name,
+                image_id=int(image_id),
+                K=intrinsics(cam),
+                cam_from_world=cam_from_world(image),
+                width=int(cam.width),
+                height=int(cam.height),
+            )
+        )
+    return sorted(out, key=lambda v: v.name)
+
+
+def camera_centers(rec) -> dict[str, np.ndarray]:
+    """Image name → camera centre (world) for every registered image."""
+    out = {}
+    for image in rec.images.values():
+        if is_registered(image):
+            T = cam_from_world(image)
+            out[image.name] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+def scene_normalization(centers: np.ndarray) -> dict[str, object]:
+    """Centre and radius of the camera centres (radius = max distance from their mean)."""
+    centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
+    center = centers.mean(axis=0)
+    dists = np.linalg.norm(centers - center, axis=1)
+    radius = float(dists.max()) if len(dists) else 1.0
+    return {"center": center.tolist(), "radius": radius if radius > 0 else 1.0, "mean_distance": float(dists.mean())}
+
+
+def umeyama_similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Least-squares similarity (s, R, t) with dst ≈ s·R·src + t (Umeyama 1991)."""
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    xs, xd = src - mu_s, dst - mu_d
+    cov = xd.T @ xs / len(src)
+    U, S, Vt = np.linalg.svd(cov)
+    D = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        D[2, 2] = -1
+    R = U @ D @ Vt
+    var_s = (xs**2).sum() / len(src)
+    s = float(np.trace(np.diag(S) @ D) / var_s)
+    t = mu_d - s * R @ mu_s
+    return s, R, t

@@ -1,0 +1,1 @@
+"""The `scatter-recon` command line: a click group, shared options, one rich console. Nothing else."""

@@ -1,0 +1,55 @@
+"""`scatter-recon calibrate`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from ..options import force_opt, seed_opt, threads_opt
+
+
+@click.command("calibrate")
+@click.argument("images", type=click.Path(path_type=Path), metavar="IMAGES")
+@click.option("-o", "--output", "work", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Workspace folder (calibrate/ is written inside it).")
+@click.option("--colmap", "colmap_model", type=click.Path(path_type=Path), default=None,
+              help="Import this COLMAP model (sparse folder, bin or txt) instead of running SfM.")
+@click.option("--matcher", type=click.Choice(["auto", "exhaustive", "sequential"]), default="auto", show_default=True,
+              help="auto: exhaustive up to 100 images, sequential beyond.")
+@click.option("--camera-model", default="SIMPLE_RADIAL", show_default=True, help="COLMAP camera model for SfM.")
+@click.option("--single-camera/--camera-per-image", default=True, show_default=True,
+              help="One shared camera for all photos, or one per photo.")
+@click.option("--max-image-size", type=int, default=1600, show_default=True,
+              help="Longest side for feature extraction (-1: full size).")
+@click.option("--mask", type=click.Path(path_type=Path), default=None,
+              help="Folder of feature masks, <image name>.png, black = ignore (e.g. burned-in timestamps).")
+@click.option("--skip-bad", is_flag=True, help="Skip unreadable images with a warning instead of failing.")
+@click.option("--min-registered", type=float, default=0.5, show_default=True,
+              help="Fail unless at least this fraction of the images registers.")
+@click.option("--gpu/--cpu", "use_gpu", default=False, show_default=True,
+              help="Use pycolmap's CUDA SIFT and matching where pycolmap was built with CUDA.")
+@seed_opt
+@force_opt
+@threads_opt
+def command(images: Path, work: Path, colmap_model: Path | None, matcher: str, camera_model: str,
+            single_camera: bool, max_image_size: int, mask: Path | None, skip_bad: bool,
+            min_registered: float, use_gpu: bool, seed: int, force: bool, num_threads: int | None) -> None:
+    """Camera poses for the photos in IMAGES, written to WORK/calibrate/.
+
+    Runs pycolmap in-process (SIFT, matching, incremental mapping), keeps the largest model and
+    undistorts it to PINHOLE; or, with --colmap, imports an existing model.
+
+    \b
+    Examples:
+      scatter-recon calibrate photos/ -o work/
+      scatter-recon calibrate photos/ -o work/ --colmap photos/../sparse/0
+      scatter-recon calibrate photos/ -o work/ --matcher sequential --mask masks/
+    """
+    from pipelines.calibrate import CalibrateConfig, run
+
+    run(CalibrateConfig(images=images, work=work, colmap=colmap_model, matcher=matcher,
+                        camera_model=camera_model, single_camera=single_camera,
+                        max_image_size=max_image_size, mask=mask, skip_bad=skip_bad,
+                        min_registered=min_registered, seed=seed, use_gpu=use_gpu, force=force,
+                        num_threads=-1 if num_threads is None else num_threads))

@@ -1,0 +1,87 @@
+"""Entry point: ``scatter-recon [-v|-q] [--debug] COMMAND ...``."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+import click
+
+from pipelines import __version__
+
+# Each name is a module in scattercli.commands exposing a click command called ``command``.
+COMMANDS = ("calibrate", "seed")
+
+
+class ScatterGroup(click.Group):
+    """Turns library errors into one line and an exit code; ``--debug`` shows the traceback."""
+
+    def invoke(self, ctx: click.Context):
+        from pipelines.common.console import console
+        from pipelines.common.errors import UserError
+
+        try:
+            return super().invoke(ctx)
+        except UserError as exc:
+            if ctx.obj and ctx.obj.get("debug"):
+                raise
+            console.quiet = False
+            console.print(f"[red]error:[/red] {exc}", markup=True, highlight=False, soft_wrap=True)
+            sys.exit(exc.exit_code)
+        except KeyboardInterrupt:
+            if ctx.obj and ctx.obj.get("debug"):
+                raise
+            console.print("[red]interrupted[/red]")
+            sys.exit(130)
+        except (click.exceptions.ClickException, click.exceptions.Exit, click.exceptions.Abort, SystemExit):
+            raise
+        except Exception as exc:  # a bug: still one line unless --debug
+            if ctx.obj and ctx.obj.get("debug"):
+                raise
+            console.quiet = False
+            console.print(
+                f"[red]internal error:[/red] {type(exc).__name__}: {exc} (re-run with --debug for the traceback)",
+                soft_wrap=True,
+            )
+            sys.exit(1)
+
+
+@click.group(
+    cls=ScatterGroup,
+    context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100},
+)
+@click.version_option(__version__, "--version", prog_name="scatter-recon")
+@click.option("-v", "--verbose", count=True, help="More output (-vv for debug logs).")
+@click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors.")
+@click.option("--debug", is_flag=True, help="Show full tracebacks on errors.")
+@click.pass_context
+def cli(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
+    """Reconstruct scenes photographed through fog, haze or water.
+
+    \b
+    Stages (each writes WORK/<stage>/manifest.json and is skipped when up to date):
+      calibrate  camera poses from photos (pycolmap) or an existing COLMAP model
+      seed       cleaned SfM point cloud and initial Gaussians (open3d)
+
+    \b
+    Example:
+      scatter-recon calibrate photos/ -o work/
+      scatter-recon seed work/
+    """
+    from pipelines.common.console import set_verbosity
+
+    ctx.ensure_object(dict)
+    ctx.obj["debug"] = debug
+    set_verbosity(-1 if quiet else verbose)
+
+
+for _name in COMMANDS:
+    cli.add_command(importlib.import_module(f"scattercli.commands.{_name}").command)
+
+
+def main() -> None:
+    cli(obj={})
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,31 @@
+"""Option decorators shared by several commands (rasterio's rio/options.py pattern)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+force_opt = click.option(
+    "--force", is_flag=True, help="Re-run the stage even if its inputs and config are unchanged."
+)
+overwrite_opt = click.option(
+    "--overwrite", is_flag=True, help="Replace an existing output folder."
+)
+seed_opt = click.option("--seed", type=int, default=0, show_default=True, help="Random seed (recorded).")
+backend_opt = click.option(
+    "--backend",
+    type=click.Choice(["auto", "cpu", "cuda"]),
+    default="auto",
+    show_default=True,
+    help="Rasterizer: native CPU kernel, gsplat on CUDA, or auto (CUDA when present).",
+)
+threads_opt = click.option(
+    "--num-threads", type=int, default=None, help="CPU threads (default: all cores)."
+)
+
+
+def workspace_arg(exists: bool = False):
+    return click.argument(
+        "work", type=click.Path(file_okay=False, path_type=Path, exists=exists), metavar="WORK"
+    )
