@@ -37,14 +37,14 @@ def verbosity() -> int:
 
 
 def info(message: str) -> None:
-    console.print(message)
+    console.print(message, soft_wrap=True)
 
 
 def warn(message: str) -> None:
     # Warnings are shown even with -q.
     quiet = console.quiet
     console.quiet = False
-    console.print(f"[yellow]warning:[/yellow] {message}")
+    console.print(f"[yellow]warning:[/yellow] {message}", soft_wrap=True)
     console.quiet = quiet
 
 

@@ -1,0 +1,117 @@
+"""The calibrated scene a model trains on: undistorted images, pinhole cameras, SfM tracks.
+
+Read from ``WORK/calibrate/`` (or any folder with ``images/`` and a PINHOLE COLMAP model in ``sparse/``
+or ``sparse/0/``, such as a ``scatter-recon synth`` scene).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..common.errors import UserError
+from ..io.images import read_image
+from . import colmap as colmap_io
+
+TEST_EVERY = 8  # every 8th image, sorted by name (0, 8, 16, ...), is held out for testing
+
+
+@dataclass
+class Track:
+    """One SfM point and where each view sees it."""
+
+    xyz: np.ndarray  # [3]
+    rgb: np.ndarray  # [3] in [0, 1]
+    view_indices: np.ndarray  # [L] indices into Dataset.views
+    pixels: np.ndarray  # [L, 2] COLMAP pixel coordinates (x, y), (0, 0) = corner of the top-left pixel
+
+
+@dataclass
+class Dataset:
+    root: Path
+    views: list[colmap_io.View]  # sorted by name
+    images: list[np.ndarray] = field(repr=False)  # float32 [H, W, 3] in [0, 1], same order as views
+    tracks: list[Track] = field(repr=False)
+    scene_center: np.ndarray = None  # [3]
+    scene_radius: float = 1.0
+    scale: float = 1.0  # image down-scale factor applied (1 = full size)
+
+    @property
+    def names(self) -> list[str]:
+        return [v.name for v in self.views]
+
+    def split(self, which: str) -> list[int]:
+        """Indices of 'train' or 'test' views (every TEST_EVERY-th by name is test)."""
+        test = [i for i in range(len(self.views)) if i % TEST_EVERY == 0] if len(self.views) >= 2 else []
+        if which == "test":
+            return test
+        if which == "train":
+            return [i for i in range(len(self.views)) if i not in set(test)] or list(range(len(self.views)))
+        if which == "all":
+            return list(range(len(self.views)))
+        raise ValueError(f"unknown split {which!r}")
+
+
+def find_model_dir(root: Path) -> Path:
+    for candidate in (root / "sparse", root / "sparse" / "0"):
+        if candidate.is_dir() and any(candidate.glob("cameras.*")):
+            return candidate
+    raise UserError("no COLMAP model in sparse/ or sparse/0/", root)
+
+
+def load_dataset(root: Path, downscale: int = 1, load_images: bool = True) -> Dataset:
+    """Load ``root`` (e.g. ``WORK/calibrate``). ``downscale`` divides image size and intrinsics."""
+    root = Path(root)
+    if downscale < 1:
+        raise UserError(f"downscale must be ≥ 1, got {downscale}")
+    rec = colmap_io.read_model(find_model_dir(root))
+    try:
+        views = colmap_io.views(rec)
+    except ValueError as exc:
+        raise UserError(f"{exc}; run `scatter-recon calibrate` to undistort", root) from None
+    if not views:
+        raise UserError("the COLMAP model has no registered images", root)
+    index_of_image = {v.image_id: i for i, v in enumerate(views)}
+    images = []
+    if load_images:
+        images = [_load(root / "images" / v.name, downscale, v) for v in views]
+    if downscale > 1:
+        views = [_scaled(v, downscale) for v in views]
+    tracks = []
+    for point in rec.points3D.values():
+        elements = [(el.image_id, el.point2D_idx) for el in point.track.elements]
+        idx, pix = [], []
+        for image_id, p2d in elements:
+            if image_id in index_of_image:
+                idx.append(index_of_image[image_id])
+                pix.append(np.asarray(rec.images[image_id].points2D[p2d].xy, dtype=np.float64) / downscale)
+        if idx:
+            tracks.append(Track(np.asarray(point.xyz, np.float64), np.asarray(point.color, np.float64) / 255.0,
+                                np.asarray(idx, np.int64), np.asarray(pix, np.float64)))
+    centers = np.array([v.center for v in views])
+    norm = colmap_io.scene_normalization(centers)
+    return Dataset(root=root, views=views, images=images, tracks=tracks,
+                   scene_center=np.asarray(norm["center"]), scene_radius=float(norm["radius"]), scale=downscale)
+
+
+def _load(path: Path, downscale: int, view: colmap_io.View) -> np.ndarray:
+    import cv2
+
+    image = read_image(path)
+    if image.shape[:2] != (view.height, view.width):
+        raise UserError(f"image is {image.shape[1]}×{image.shape[0]} but the model says "
+                        f"{view.width}×{view.height}", path)
+    if downscale > 1:
+        h, w = view.height // downscale, view.width // downscale
+        image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+    return image.astype(np.float32) / 255.0
+
+
+def _scaled(v: colmap_io.View, s: int) -> colmap_io.View:
+    K = v.K.copy()
+    w, h = v.width // s, v.height // s
+    K[0, :] *= w / v.width
+    K[1, :] *= h / v.height
+    return colmap_io.View(name=v.name, image_id=v.image_id, K=K, cam_from_world=v.cam_from_world, width=w, height=h)
