@@ -94,7 +94,7 @@ def read_gaussian_ply(path: Path) -> GaussianPly:
     except Exception as exc:
         raise UserError(f"not a readable PLY file ({exc})", path) from None
     props = [p.name for p in vertex.properties]
-    required = gaussian_attribute_names(0)
+    required = [n for n in gaussian_attribute_names(0) if n not in ("nx", "ny", "nz")]  # normals optional
     missing = [name for name in required if name not in props]
     if missing:
         raise UserError(f"not a 3DGS Gaussian PLY: missing {', '.join(missing)}", path)

@@ -1,0 +1,46 @@
+# make demo   set up .venv and run the main job on the bundled fog sample (sample_data/fog)
+# make test   set up .venv and run the test suite (what .ci/run calls)
+# make bench  run the benchmarks (one JSON line each)
+
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+DEMO_SCENE ?= sample_data/fog
+DEMO_WORK  ?= work/demo-fog
+
+.PHONY: setup demo test bench system-deps clean
+
+setup: system-deps $(STAMP)
+
+# open3d links against libusb-1.0 at import time.
+system-deps:
+	@if ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then :; \
+	elif [ "$$(id -u)" = "0" ] && command -v apt-get >/dev/null; then \
+		echo "installing libusb-1.0-0 (needed by open3d) with apt-get"; \
+		DEBIAN_FRONTEND=noninteractive apt-get update -qq && \
+		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null; \
+	else \
+		echo "error: open3d needs the system library libusb-1.0-0; install it with: sudo apt-get install libusb-1.0-0" >&2; \
+		exit 1; \
+	fi
+
+$(STAMP): pyproject.toml constraints.txt
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -c constraints.txt -e '.[test]'
+	$(BIN)/python -c "import torch, open3d, pycolmap, cv2; print('torch', torch.__version__, '| pycolmap', pycolmap.__version__, '| open3d', open3d.__version__)"
+	@touch $(STAMP)
+
+demo: setup
+	$(BIN)/scatter-recon calibrate $(DEMO_SCENE)/images -o $(DEMO_WORK)
+	$(BIN)/scatter-recon seed $(DEMO_WORK)
+
+test: setup
+	$(BIN)/python -m pytest -q -p no:cacheprovider tests
+
+bench: setup
+	@for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done
+
+clean:
+	rm -rf work build *.egg-info

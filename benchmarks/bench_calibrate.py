@@ -1,0 +1,127 @@
+"""Benchmark: `scatter-recon calibrate` against the COLMAP command-line tool on the same images.
+
+Prints one JSON line: wall time and peak memory of both, their ratio, and both registration counts.
+Goal: the same images registered, and no slower than the COLMAP CLI.
+
+Images: 25 consecutive frames of ../shared/data/beer (0053-0070, 0000-0006), resized to 540x960, the same
+subset the tests use. Both tools run with one shared SIMPLE_RADIAL camera, SIFT on the CPU with
+max_image_size 1600, exhaustive matching, incremental mapping, and undistortion.
+The COLMAP CLI comes from Debian's `colmap` package; this script installs it with apt-get when it runs
+as root and the package is missing (otherwise it says what to install).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+BEER = Path(os.environ.get("SCATTER_RECON_SHARED", REPO.parent / "shared")) / "data" / "beer" / "images"
+
+
+def ensure_colmap() -> str:
+    exe = shutil.which("colmap")
+    if exe:
+        return exe
+    if os.geteuid() == 0 and shutil.which("apt-get"):
+        env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
+        subprocess.run(["apt-get", "update", "-qq"], check=True, env=env)
+        subprocess.run(["apt-get", "install", "-y", "-qq", "colmap"], check=True, env=env, stdout=subprocess.DEVNULL)
+        exe = shutil.which("colmap")
+    if not exe:
+        sys.exit("bench_calibrate: the COLMAP CLI is missing; install it with: sudo apt-get install colmap")
+    return exe
+
+
+def prepare_images(out: Path) -> list[str]:
+    import cv2
+
+    names = sorted(p.name for p in BEER.iterdir())
+    chosen = names[53:] + names[:7]
+    out.mkdir(parents=True)
+    for name in chosen:
+        image = cv2.imread(str(BEER / name), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+        image = cv2.resize(image, (540, 960), interpolation=cv2.INTER_AREA)
+        cv2.imwrite(str(out / name), image, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    return chosen
+
+
+def timed(commands: list[list[str]]) -> tuple[float, float]:
+    """Wall seconds and peak RSS (MB, the largest of the processes) of running ``commands`` in turn."""
+    peak_kb = 0
+    t0 = time.perf_counter()
+    for cmd in commands:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        _, status, usage = os.wait4(proc.pid, 0)
+        stderr = proc.stderr.read().decode(errors="replace")
+        proc.stderr.close()
+        code = os.waitstatus_to_exitcode(status)
+        if code != 0:
+            sys.exit(f"bench_calibrate: {' '.join(cmd[:2])} failed ({code}): {stderr.strip().splitlines()[-1:]}")
+        peak_kb = max(peak_kb, usage.ru_maxrss)
+    return time.perf_counter() - t0, peak_kb / 1024
+
+
+def main() -> None:
+    os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")  # the COLMAP CLI links Qt; no display here
+    if not BEER.is_dir():
+        sys.exit(f"bench_calibrate: test data not found at {BEER}")
+    colmap = ensure_colmap()
+    import pycolmap
+
+    with tempfile.TemporaryDirectory(prefix="bench_calibrate_") as tmp:
+        tmp = Path(tmp)
+        names = prepare_images(tmp / "images")
+
+        ours_s, ours_mb = timed([[str(Path(sys.executable).parent / "scatter-recon"), "-q", "calibrate",
+                                  str(tmp / "images"), "-o", str(tmp / "ours"), "--matcher", "exhaustive"]])
+        ours = json.loads((tmp / "ours" / "calibrate" / "report.json").read_text())
+
+        db, sparse, dense = tmp / "colmap.db", tmp / "colmap_sparse", tmp / "colmap_dense"
+        sparse.mkdir()
+        cli_s, cli_mb = timed([
+            [colmap, "feature_extractor", "--database_path", str(db), "--image_path", str(tmp / "images"),
+             "--ImageReader.single_camera", "1", "--ImageReader.camera_model", "SIMPLE_RADIAL",
+             "--SiftExtraction.use_gpu", "0", "--SiftExtraction.max_image_size", "1600"],
+            [colmap, "exhaustive_matcher", "--database_path", str(db), "--SiftMatching.use_gpu", "0"],
+            [colmap, "mapper", "--database_path", str(db), "--image_path", str(tmp / "images"),
+             "--output_path", str(sparse)],
+        ])
+        models = sorted(p for p in sparse.iterdir() if p.is_dir())
+        recs = [pycolmap.Reconstruction(str(m)) for m in models]
+        best = max(recs, key=lambda r: r.num_reg_images()) if recs else None
+        best_dir = models[recs.index(best)] if best else None
+        und_s, und_mb = (0.0, 0.0)
+        if best_dir is not None:
+            und_s, und_mb = timed([[colmap, "image_undistorter", "--image_path", str(tmp / "images"),
+                                    "--input_path", str(best_dir), "--output_path", str(dense)]])
+        cli_s += und_s
+        cli_mb = max(cli_mb, und_mb)
+        result = {
+            "benchmark": "calibrate",
+            "images": len(names),
+            "size": "540x960",
+            "cpu_count": os.cpu_count(),
+            "scatter_recon_s": round(ours_s, 2),
+            "scatter_recon_peak_mb": round(ours_mb, 1),
+            "scatter_recon_registered": ours["registered"],
+            "colmap_cli_s": round(cli_s, 2),
+            "colmap_cli_peak_mb": round(cli_mb, 1),
+            "colmap_cli_registered": best.num_reg_images() if best else 0,
+            "colmap_cli_version": subprocess.run([colmap, "help"], capture_output=True, text=True).stdout.splitlines()[0][:60],
+            "pycolmap_version": pycolmap.__version__,
+            "ratio": round(ours_s / cli_s, 3),  # < 1: scatter-recon is faster
+            "goal": "same registered count, ratio <= 1",
+        }
+        result["meets_goal"] = result["scatter_recon_registered"] >= result["colmap_cli_registered"] and result["ratio"] <= 1.0
+        print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
