@@ -41,7 +41,7 @@ class CalibrateConfig:
     skip_bad: bool = False
     min_registered: float = 0.5
     seed: int = 0
-    use_gpu: bool = False
+    device: str = "auto"  # auto: pycolmap's CUDA SIFT/matching when pycolmap was built with CUDA
     force: bool = False
     num_threads: int = -1
 
@@ -79,6 +79,8 @@ def run(cfg: CalibrateConfig) -> Path:
 
 
 def _validate(cfg: CalibrateConfig) -> None:
+    if cfg.device not in ("auto", "cpu", "cuda"):
+        raise UserError(f"unknown device {cfg.device!r}; choose auto, cpu or cuda")
     if cfg.matcher not in MATCHERS:
         raise UserError(f"unknown matcher {cfg.matcher!r}; choose one of {', '.join(MATCHERS)}")
     if not 0.0 < cfg.min_registered <= 1.0:
@@ -107,7 +109,10 @@ def _run_sfm(cfg: CalibrateConfig, names: list[str], ctx: StageContext) -> dict:
     # glog's per-image chatter stays off the console unless -vv; our own errors say what failed.
     pycolmap.logging.minloglevel = 0 if verbosity() >= 2 else 3
     database = ctx.staging / "database.db"
-    device = pycolmap.Device.cuda if (cfg.use_gpu and pycolmap.has_cuda) else pycolmap.Device.cpu
+    if cfg.device == "cuda" and not pycolmap.has_cuda:
+        raise UserError("--device cuda: this pycolmap was built without CUDA (use --device auto or cpu)")
+    use_cuda = cfg.device == "cuda" or (cfg.device == "auto" and pycolmap.has_cuda)
+    device = pycolmap.Device.cuda if use_cuda else pycolmap.Device.cpu
 
     with ctx.timed("extract"):
         _extract(cfg, names, database, device)

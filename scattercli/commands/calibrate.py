@@ -27,14 +27,14 @@ from ..options import force_opt, seed_opt, threads_opt
 @click.option("--skip-bad", is_flag=True, help="Skip unreadable images with a warning instead of failing.")
 @click.option("--min-registered", type=float, default=0.5, show_default=True,
               help="Fail unless at least this fraction of the images registers.")
-@click.option("--gpu/--cpu", "use_gpu", default=False, show_default=True,
-              help="Use pycolmap's CUDA SIFT and matching where pycolmap was built with CUDA.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
+              help="SIFT and matching on the CPU or CUDA; auto uses CUDA where pycolmap was built with it.")
 @seed_opt
 @force_opt
 @threads_opt
 def command(images: Path, work: Path, colmap_model: Path | None, matcher: str, camera_model: str,
             single_camera: bool, max_image_size: int, mask: Path | None, skip_bad: bool,
-            min_registered: float, use_gpu: bool, seed: int, force: bool, num_threads: int | None) -> None:
+            min_registered: float, device: str, seed: int, force: bool, num_threads: int | None) -> None:
     """Camera poses for the photos in IMAGES, written to WORK/calibrate/.
 
     Runs pycolmap in-process (SIFT, matching, incremental mapping), keeps the largest model and
@@ -51,5 +51,5 @@ def command(images: Path, work: Path, colmap_model: Path | None, matcher: str, c
     run(CalibrateConfig(images=images, work=work, colmap=colmap_model, matcher=matcher,
                         camera_model=camera_model, single_camera=single_camera,
                         max_image_size=max_image_size, mask=mask, skip_bad=skip_bad,
-                        min_registered=min_registered, seed=seed, use_gpu=use_gpu, force=force,
+                        min_registered=min_registered, seed=seed, device=device, force=force,
                         num_threads=-1 if num_threads is None else num_threads))
