@@ -298,3 +298,27 @@ def test_sfm_on_fog_sample_recovers_true_cameras(tmp_path):
     radius = colmap_io.scene_normalization(np.array(list(truth.values())))["radius"]
     error = centre_alignment_error(centres(work / "calibrate" / "sparse"), truth, radius)
     assert error < 0.01, f"worst camera centre is off by {error:.2%} of the camera-centre radius"
+
+
+def test_killed_calibrate_leaves_no_done_manifest_and_reruns(synthetic_radial, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    work = tmp_path / "work"
+    proc = subprocess.Popen([sys.executable, "-m", "scattercli.main", "calibrate", str(synthetic_radial["images"]),
+                             "-o", str(work)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 60
+    # Wait until SIFT has written its database inside the staging folder, then kill without warning.
+    while time.time() < deadline and not list(work.glob(".calibrate.staging-*/database.db")):
+        time.sleep(0.05)
+    assert list(work.glob(".calibrate.staging-*")), "calibrate never started writing"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (work / "calibrate" / "manifest.json").exists()
+    result = invoke("calibrate", synthetic_radial["images"], "-o", work)
+    assert result.exit_code == 0, result.output
+    assert json.loads((work / "calibrate" / "manifest.json").read_text())["status"] == "done"
+    assert not list(work.glob(".calibrate.staging-*")), "the killed run's staging folder was not cleaned up"

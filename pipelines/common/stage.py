@@ -133,6 +133,7 @@ def run_stage(
     if previous is not None and previous.get("status") == "done" and not force:
         info(f"[yellow]{name}[/yellow]: inputs or config changed, re-running")
 
+    _remove_stale_staging(stage_dir)
     staging = stage_dir.with_name(f".{stage_dir.name}.staging-{os.getpid()}")
     if staging.exists():
         shutil.rmtree(staging)
@@ -161,6 +162,27 @@ def run_stage(
         shutil.rmtree(staging, ignore_errors=True)
         raise
     return stage_dir
+
+
+def _remove_stale_staging(stage_dir: Path) -> None:
+    """Delete staging folders left by runs that were killed (their process no longer exists)."""
+    for leftover in stage_dir.parent.glob(f".{stage_dir.name}.staging-*"):
+        try:
+            pid = int(leftover.name.rsplit("-", 1)[1])
+        except ValueError:
+            continue
+        if pid != os.getpid() and not _alive(pid):
+            shutil.rmtree(leftover, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 # Options that change how a stage talks, not what it computes, are left out of the comparison.
