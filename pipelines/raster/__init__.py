@@ -1,0 +1,6 @@
+"""Gaussian rasterization: `rasterize(gaussians, camera, colors)` with CPU (native), torch and CUDA backends."""
+
+from .api import GaussianParams, RenderOutput, available_backends, rasterize
+from .camera import Camera
+
+__all__ = ["Camera", "GaussianParams", "RenderOutput", "available_backends", "rasterize"]
