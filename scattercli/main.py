@@ -10,7 +10,7 @@ import click
 from pipelines import __version__
 
 # Each name is a module in scattercli.commands exposing a click command called ``command``.
-COMMANDS = ("calibrate", "seed", "synth")
+COMMANDS = ("calibrate", "seed", "synth", "train")
 
 
 class ScatterGroup(click.Group):

@@ -84,3 +84,13 @@ def assert_clean_failure(result, *fragments: str, work: Path | None = None) -> N
     if work is not None and work.exists():
         leftovers = [p for p in work.rglob("*") if ".staging-" in p.name or p.name == "manifest.json"]
         assert not leftovers, leftovers
+
+
+@pytest.fixture(autouse=True)
+def _default_verbosity():
+    """The console is process-wide; a test that ran the CLI with -q must not silence the next one."""
+    from pipelines.common.console import set_verbosity
+
+    set_verbosity(0)
+    yield
+    set_verbosity(0)

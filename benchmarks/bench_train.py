@@ -1,0 +1,116 @@
+"""Training speed (and, with --quality, the clear-scene quality bar) of `scatter-recon train --model 3dgs`.
+
+    .venv/bin/python benchmarks/bench_train.py [--scene sample_data/fog] [--steps 300] [--threads 2]
+    .venv/bin/python benchmarks/bench_train.py --quality [--quality-steps 1500]
+
+Speed: the scene is imported (calibrate --colmap, seed) into a temporary workspace, trained for --steps
+with the default schedule for that many steps, and iterations/s are measured over the logged steps
+(set-up and the final test evaluation excluded). The reference, measured in the same process: the raw
+rasterizer forward+backward on the seed Gaussians for the same views, as iterations/s; ``ratio`` =
+train it/s ÷ raster it/s (the share of a step that rasterization is, given the growth of N).
+Quality: `scatter-recon synth --preset clear`, then train --quality-steps; prints test PSNR and wall time
+(the bar: ≥ 28 dB within 180 s on 2 cores).
+
+Prints one JSON line per measurement.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+CLI = [sys.executable, "-m", "scattercli.main", "-q"]
+
+
+def import_scene(scene: Path, work: Path) -> Path:
+    model = scene / "sparse" / "0" if (scene / "sparse" / "0").is_dir() else scene / "sparse"
+    subprocess.run([*CLI, "calibrate", str(scene / "images"), "-o", str(work), "--colmap", str(model)], check=True)
+    subprocess.run([*CLI, "seed", str(work)], check=True)
+    return work
+
+
+def raster_reference(work: Path, backend: str, reps: int = 20) -> float:
+    """Forward+backward of the rasterizer alone on the seed Gaussians, iterations/s over the train views."""
+    from pipelines.io.ply import read_gaussian_ply
+    from pipelines.model.registry import build_3dgs, camera_from_view
+    from pipelines.scene.dataset import load_dataset
+    from pipelines.train import TrainConfig, resolve
+
+    cfg = resolve(TrainConfig(work=work))
+    dataset = load_dataset(work / "calibrate")
+    model = build_3dgs(read_gaussian_ply(work / "seed" / "gaussians_init.ply"), dataset, cfg)
+    cams = [camera_from_view(dataset.views[i]) for i in dataset.split("train")]
+    for cam in cams[:3]:  # warm-up (and the native build, if any)
+        model.render(cam, sh_degree=0, backend=backend).rgb.sum().backward()
+    t0 = time.perf_counter()
+    for k in range(reps):
+        model.render(cams[k % len(cams)], sh_degree=0, backend=backend).rgb.sum().backward()
+    return reps / (time.perf_counter() - t0)
+
+
+def train(work: Path, steps: int, backend: str, threads: int, eval_every: int = 0) -> tuple[dict, list[dict], float]:
+    from pipelines.train import TrainConfig, run
+
+    t0 = time.perf_counter()
+    run_dir = run(TrainConfig(work=work, max_steps=steps, backend=backend, num_threads=threads, eval_every=eval_every,
+                              checkpoint_every=max(steps, 1), log_every=10))
+    wall = time.perf_counter() - t0
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return json.loads((run_dir / "manifest.json").read_text()), rows, wall
+
+
+def speed(args) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        work = import_scene(args.scene.resolve(), Path(tmp) / "work")
+        reference = raster_reference(work, args.backend)
+        manifest, rows, wall = train(work, args.steps, args.backend, args.threads)
+        # rows before the last one carry no test evaluation; the first row absorbs the warm-up
+        first, last = rows[0], rows[-2]
+        its = (last["step"] - first["step"]) / (last["elapsed_s"] - first["elapsed_s"])
+        return {"bench": "train_speed", "scene": str(args.scene), "backend": args.backend, "threads": args.threads,
+                "steps": args.steps, "iters_per_s": round(its, 2), "raster_fwdbwd_iters_per_s": round(reference, 2),
+                "ratio_train_to_raster": round(its / reference, 3),
+                "num_gaussians_start": rows[0]["num_gaussians"], "num_gaussians_end": rows[-1]["num_gaussians"],
+                "test_psnr": round(manifest["result"]["test_psnr"], 3), "wall_s": round(wall, 1)}
+
+
+def quality(args) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        scene = Path(tmp) / "clear"
+        subprocess.run([*CLI, "synth", str(scene), "--preset", "clear"], check=True)
+        work = import_scene(scene, Path(tmp) / "work")
+        t0 = time.perf_counter()
+        manifest, rows, wall = train(work, args.quality_steps, args.backend, args.threads,
+                                     eval_every=max(1, args.quality_steps // 4))
+        evals = [(r["step"], round(r["test_psnr"], 2), r["elapsed_s"]) for r in rows if "test_psnr" in r]
+        psnr = manifest["result"]["test_psnr"]
+        return {"bench": "train_quality", "scene": "synth --preset clear (200x150, 24 views)", "backend": args.backend,
+                "threads": args.threads, "steps": args.quality_steps, "test_psnr": round(psnr, 3),
+                "train_wall_s": round(wall, 1), "evals_step_psnr_elapsed": evals,
+                "num_gaussians_end": rows[-1]["num_gaussians"], "passes": bool(psnr >= 28.0 and wall <= 180.0),
+                "elapsed_s": round(time.perf_counter() - t0, 1)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scene", type=Path, default=REPO / "sample_data" / "fog")
+    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--backend", default="cpu")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--quality", action="store_true", help="run the clear-scene quality bar instead")
+    parser.add_argument("--quality-steps", type=int, default=1500)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    print(json.dumps(quality(args) if args.quality else speed(args)), flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,5 @@
+"""Image-quality metrics."""
+
+from .image import mse, psnr
+
+__all__ = ["mse", "psnr"]

@@ -1,0 +1,136 @@
+"""`--model` names → model builders, and the small interface the train loop relies on.
+
+A model is built from the seed Gaussians and the dataset, renders one camera into named images, hands
+the optimiser its parameter groups (each with a ``name`` and base ``lr``; an ``lr_final`` asks for
+exponential decay to that value over the run) and round-trips through ``state_dict``. Models with
+Gaussians expose them as ``gaussians`` (a ParameterDict the density strategy edits in place).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, Protocol
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..io.ply import GaussianPly
+from ..raster import Camera, GaussianParams, rasterize
+from . import gaussians as G
+
+
+@dataclass(frozen=True)
+class Render:
+    rgb: Tensor  # [H, W, 3] what the camera sees (the image the photometric loss compares)
+    alpha: Tensor  # [H, W, 1]
+    depth: Tensor  # [H, W, 1]
+    means2d: Tensor  # [N, 2] projected centres; .grad holds dL/d(means2d) after backward
+    radii: Tensor  # [N] int32, 0 where culled
+
+
+class Model(Protocol):
+    name: str
+    gaussians: torch.nn.ParameterDict | None
+
+    def render(self, camera: Camera, *, sh_degree: int, backend: str) -> Render: ...
+    def param_groups(self) -> list[dict[str, Any]]: ...
+    def state_dict(self) -> dict[str, Any]: ...
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+    def to_ply(self) -> GaussianPly: ...
+
+
+@dataclass(frozen=True)
+class GaussianLearningRates:
+    """3DGS rates (SPEC §5); ``means`` is multiplied by the scene extent and decays to ``means_final``."""
+
+    means: float = 1.6e-4
+    means_final: float = 1.6e-6
+    sh_dc: float = 2.5e-3
+    sh_rest: float = 2.5e-3 / 20  # 3DGS: higher SH bands learn 20× slower than the DC term
+    opacity: float = 5e-2
+    scales: float = 5e-3
+    quats: float = 1e-3
+    background: float = 1e-2  # the learned background colour (not a 3DGS parameter)
+
+
+def camera_from_view(view) -> Camera:
+    """The rasterizer camera of a dataset `View` (COLMAP world-to-camera, OpenCV axes)."""
+    return Camera(
+        viewmat=torch.tensor(np.asarray(view.cam_from_world), dtype=torch.float32),
+        K=torch.tensor(np.asarray(view.K), dtype=torch.float32),
+        width=int(view.width),
+        height=int(view.height),
+    )
+
+
+class GaussianSplatModel:
+    """Plain 3D Gaussian splatting in clear air: τ = 1, A = 0, plus a background colour (SPEC §4),
+    learned by default so that sky and haze need no Gaussians."""
+
+    name = "3dgs"
+
+    def __init__(self, params: dict[str, Tensor], extent: float, lrs: GaussianLearningRates,
+                 background: tuple[float, float, float] = (0.0, 0.0, 0.0), learn_background: bool = False):
+        G.check_params(params)
+        self.gaussians = torch.nn.ParameterDict({k: torch.nn.Parameter(params[k].contiguous()) for k in G.PARAM_NAMES})
+        self.extent = float(extent)
+        self.lrs = lrs
+        self.background = torch.nn.Parameter(torch.tensor(background, dtype=torch.float32),
+                                             requires_grad=learn_background)
+        self.learn_background = learn_background
+
+    @property
+    def num_gaussians(self) -> int:
+        return int(self.gaussians["means"].shape[0])
+
+    def render(self, camera: Camera, *, sh_degree: int, backend: str = "auto") -> Render:
+        p = self.gaussians
+        rot, t = camera.viewmat[:3, :3], camera.viewmat[:3, 3]
+        center = -(rot.T @ t)
+        dirs = p["means"] - center
+        dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        colors = G.sh_to_rgb(p["sh_dc"], p["sh_rest"], dirs, sh_degree)
+        params = GaussianParams(means=p["means"], quats=p["quats"], scales=G.scales(p), opacities=G.opacity(p))
+        out = rasterize(params, camera, colors, backend=backend, background=self.background)
+        return Render(rgb=out.colors, alpha=out.alpha, depth=out.depth, means2d=out.means2d, radii=out.radii)
+
+    def param_groups(self) -> list[dict[str, Any]]:
+        lr = self.lrs
+        rates = {
+            "means": lr.means * self.extent, "sh_dc": lr.sh_dc, "sh_rest": lr.sh_rest,
+            "opacity_logits": lr.opacity, "log_scales": lr.scales, "quats": lr.quats,
+        }
+        groups = [{"name": k, "params": [self.gaussians[k]], "lr": rates[k]} for k in G.PARAM_NAMES]
+        groups[0]["lr_final"] = lr.means_final * self.extent
+        if self.learn_background:
+            groups.append({"name": "background", "params": [self.background], "lr": lr.background})
+        return groups
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"gaussians": {k: v.detach().clone() for k, v in self.gaussians.items()},
+                "background": self.background.detach().clone()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        params = state["gaussians"]
+        G.check_params(params)
+        for k in G.PARAM_NAMES:
+            self.gaussians[k] = torch.nn.Parameter(params[k].clone().contiguous())
+        self.background = torch.nn.Parameter(state["background"].clone(), requires_grad=self.learn_background)
+
+    def to_ply(self) -> GaussianPly:
+        return G.params_to_ply(dict(self.gaussians.items()))
+
+
+def build_3dgs(init: GaussianPly, dataset, cfg) -> GaussianSplatModel:
+    """From the seed PLY: SH padded to degree ``cfg.max_sh_degree``; extent = 1.1 × camera radius (3DGS)."""
+    params = G.params_from_ply(init, cfg.max_sh_degree)
+    return GaussianSplatModel(params, scene_extent(dataset), cfg.learning_rates, tuple(cfg.background),
+                              cfg.learn_background)
+
+
+def scene_extent(dataset) -> float:
+    return 1.1 * float(dataset.scene_radius)
+
+
+MODELS: dict[str, Callable[..., Model]] = {"3dgs": build_3dgs}

@@ -1,0 +1,472 @@
+"""Stage `train`: optimise a model (``--model``) against the calibrated photos.
+
+Writes ``WORK/train/<run>/``:
+
+    manifest.json       status "running" while training, "done" at the end (inputs, config, outputs)
+    ckpts/step-XXXXXXXXX.pt   checkpoints every ``checkpoint_every`` steps and at the end
+    metrics.jsonl       one JSON object per logged step (step, loss, num_gaussians, ... test_psnr)
+    point_cloud.ply     the final Gaussians in the 3DGS layout
+
+Unlike one-shot stages, training writes in place so that it can be resumed: ``resume`` continues from
+the newest checkpoint; with the same config, on the CPU, the result is bitwise the run that was never
+stopped (the checkpoint holds parameters, Adam moments, the lr schedule, the density-control state and
+every RNG). Steps count from 1; step s is the s-th optimiser update.
+
+One step: pick a training view (a shuffled pass over the train split, as 3DGS), render it, loss
+0.8·L1 + 0.2·(1 − SSIM), backward, density statistics, Adam step, then refine / opacity reset when the
+schedule says so. The SH degree starts at 0 and rises by one every ``sh_degree_interval`` steps.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import shutil
+import signal
+import threading
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from . import __version__
+from .common import atomic
+from .common.checkpoint import (
+    global_rng_states, latest_checkpoint, load_checkpoint, prune_checkpoints, save_checkpoint,
+    set_global_rng_states,
+)
+from .common.console import info, progress
+from .common.errors import UserError
+from .common.stage import MANIFEST, config_to_dict, hash_inputs, read_manifest, require_done
+from .model.registry import MODELS, GaussianLearningRates, camera_from_view, scene_extent
+from .model.strategy import DensifyConfig, DensityStrategy
+
+METRICS = "metrics.jsonl"
+POINT_CLOUD = "point_cloud.ply"
+CKPT_DIR = "ckpts"
+# Options that change how a run talks or where it resumes, not what it computes.
+_NOT_COMPARED = {"work", "force", "resume", "num_threads", "fail_at_step", "keep_checkpoints"}
+
+
+class TrainingInterrupted(UserError):
+    """Ctrl-C: a checkpoint was written; exit status 130 like any interrupted command."""
+
+    exit_code = 130
+
+
+@dataclass
+class TrainConfig:
+    work: Path
+    model: str = "3dgs"
+    run_name: str | None = None  # None: the model name
+    max_steps: int = 30_000
+    seed: int = 0
+    backend: str = "auto"
+    downscale: int = 1
+    checkpoint_every: int = 1000
+    eval_every: int = 1000  # 0: evaluate on the test split only at the end
+    log_every: int = 10
+    sh_degree_interval: int = 1000
+    max_sh_degree: int = 3
+    densify: DensifyConfig | None = None  # None: the 3DGS defaults scaled to max_steps
+    learning_rates: GaussianLearningRates = field(default_factory=GaussianLearningRates)
+    background: tuple[float, float, float] = (0.5, 0.5, 0.5)  # initial value when learned
+    learn_background: bool = True
+    keep_checkpoints: int = 3  # newest checkpoints kept on disk (0: all)
+    num_threads: int | None = None
+    resume: bool = False
+    force: bool = False
+    fail_at_step: int | None = None  # test hook: the loss is made NaN at this step
+
+
+def default_densify(max_steps: int) -> DensifyConfig:
+    return DensifyConfig().scaled_to(max_steps)
+
+
+def resolve(cfg: TrainConfig) -> TrainConfig:
+    """Fill in defaults that depend on other fields and check ranges (UserError on bad values)."""
+    if cfg.model not in MODELS:
+        raise UserError(f"unknown model {cfg.model!r}; choose one of {', '.join(sorted(MODELS))}")
+    for name in ("max_steps", "checkpoint_every", "log_every", "sh_degree_interval", "downscale"):
+        if getattr(cfg, name) < 1:
+            raise UserError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(cfg, name)}")
+    if cfg.eval_every < 0:
+        raise UserError(f"--eval-every must be ≥ 0, got {cfg.eval_every}")
+    if not 0 <= cfg.max_sh_degree <= 3:
+        raise UserError(f"SH degree must be 0..3, got {cfg.max_sh_degree}")
+    if cfg.backend not in ("auto", "cpu", "torch", "cuda"):
+        raise UserError(f"unknown backend {cfg.backend!r}")
+    run_name = cfg.run_name or cfg.model
+    if not run_name.replace("-", "").replace("_", "").replace(".", "").isalnum() or run_name.startswith("."):
+        raise UserError(f"--run must be a plain folder name (letters, digits, - _ .), got {run_name!r}")
+    densify = cfg.densify if cfg.densify is not None else default_densify(cfg.max_steps)
+    return replace(cfg, run_name=run_name, densify=densify, background=tuple(float(c) for c in cfg.background))
+
+
+def comparable_config(cfg: TrainConfig) -> dict[str, Any]:
+    return {k: v for k, v in config_to_dict(cfg).items() if k not in _NOT_COMPARED}
+
+
+class ExponentialDecay:
+    """lr(s) = lr · (lr_final / lr)^(s / max_steps) for groups with ``lr_final``; others stay constant."""
+
+    def __init__(self, optimizer: torch.optim.Optimizer, max_steps: int):
+        self.optimizer = optimizer
+        self.max_steps = max_steps
+        self.base = [(g["lr"], g.get("lr_final")) for g in optimizer.param_groups]
+        self.last_step = 0
+
+    def set_step(self, step: int) -> None:
+        t = min(max(step / self.max_steps, 0.0), 1.0)
+        for group, (lr, lr_final) in zip(self.optimizer.param_groups, self.base):
+            group["lr"] = lr if lr_final is None else math.exp((1 - t) * math.log(lr) + t * math.log(lr_final))
+        self.last_step = step
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"last_step": self.last_step, "max_steps": self.max_steps,
+                "base": [[lr, lr_final] for lr, lr_final in self.base]}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.max_steps = int(state["max_steps"])
+        self.base = [(lr, lr_final) for lr, lr_final in state["base"]]
+        self.set_step(int(state["last_step"]))
+
+
+class ViewSampler:
+    """Training views in shuffled passes (a fresh permutation whenever the pass is used up)."""
+
+    def __init__(self, indices: list[int], seed: int):
+        self.indices = torch.tensor(indices, dtype=torch.int64)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.queue: list[int] = []
+
+    def next(self) -> int:
+        if not self.queue:
+            self.queue = self.indices[torch.randperm(len(self.indices), generator=self.generator)].tolist()
+        return self.queue.pop(0)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"generator": self.generator.get_state(), "queue": torch.tensor(self.queue, dtype=torch.int64)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.generator.set_state(state["generator"])
+        self.queue = state["queue"].tolist()
+
+
+def sh_degree_at(step: int, interval: int, max_degree: int) -> int:
+    """0 for steps 1..interval, then one more band every ``interval`` steps, up to ``max_degree``."""
+    return min(max_degree, (step - 1) // interval)
+
+
+class _SigintFlag:
+    """First Ctrl-C asks the loop to checkpoint and stop at the end of the step; a second one aborts."""
+
+    def __init__(self):
+        self.raised = False
+        self.previous = None
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self.previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        if self.raised:
+            raise KeyboardInterrupt
+        self.raised = True
+
+    def __exit__(self, *exc):
+        if self.previous is not None:
+            signal.signal(signal.SIGINT, self.previous)
+        return False
+
+
+@dataclass
+class _Session:
+    """Everything the loop mutates, gathered so that checkpoints save and restore it in one place."""
+
+    model: Any
+    optimizer: torch.optim.Optimizer
+    scheduler: ExponentialDecay
+    strategy: DensityStrategy | None
+    sampler: ViewSampler
+    split_generator: torch.Generator
+
+    def payload(self, config: dict[str, Any]) -> dict[str, Any]:
+        return {
+            "model_name": self.model.name,
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "strategy_state": self.strategy.state_dict() if self.strategy else {},
+            "rng_states": {**global_rng_states(), "sampler": self.sampler.state_dict(),
+                           "densify": self.split_generator.get_state()},
+            "config": config,
+            "tool_version": __version__,
+        }
+
+
+def run(cfg: TrainConfig) -> Path:
+    cfg = resolve(cfg)
+    work = Path(cfg.work)
+    calib, seed_dir = work / "calibrate", work / "seed"
+    require_done(calib, "calibrate")
+    require_done(seed_dir, "seed")
+    init_ply = seed_dir / "gaussians_init.ply"
+    run_dir = work / "train" / cfg.run_name
+    inputs = hash_inputs({"gaussians_init": init_ply, "sparse": calib / "sparse"})
+    config = comparable_config(cfg)
+
+    previous = read_manifest(run_dir)
+    if run_dir.exists() and previous is None and any(run_dir.iterdir()):
+        raise UserError(f"exists but is not a scatter-recon train run (no {MANIFEST}); move it away or pick "
+                        "another --run", run_dir)
+    same = previous is not None and previous.get("inputs") == inputs and previous.get("config") == config
+    if previous is not None and not cfg.force:
+        if previous.get("status") == "done":
+            if same:
+                info(f"[green]train[/green]: up to date, skipped (inputs and config unchanged; --force re-runs) "
+                     f"→ {run_dir}")
+                return run_dir
+            if cfg.resume:
+                raise UserError(f"the finished run here has other inputs or config ({_diff(previous, inputs, config)}); "
+                                "--force starts it over", run_dir)
+            info("[yellow]train[/yellow]: inputs or config changed, re-running from scratch")
+            _clear(run_dir)
+        elif not cfg.resume:
+            raise UserError(f"an unfinished training run is here (status {previous.get('status')!r}); pass --resume "
+                            "to continue it or --force to start over", run_dir)
+        elif not same:
+            raise UserError(f"cannot resume: inputs or config differ from the run here "
+                            f"({_diff(previous, inputs, config)}); --force starts over", run_dir)
+    elif cfg.force:
+        _clear(run_dir)
+
+    ckpt_dir = run_dir / CKPT_DIR
+    resume_from = latest_checkpoint(ckpt_dir) if cfg.resume and not cfg.force else None
+    if cfg.resume and resume_from is None and previous is not None and not cfg.force:
+        info("train: no checkpoint yet in the unfinished run, starting from step 0")
+        _clear(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    started = time.strftime("%Y-%m-%dT%H:%M:%S")
+    record = {
+        "format_version": 1, "stage": "train", "status": "running", "tool_version": __version__,
+        "started": started, "inputs": inputs, "config": config, "outputs": {},
+    }
+    atomic.write_json(run_dir / MANIFEST, record)
+
+    if cfg.num_threads:
+        torch.set_num_threads(cfg.num_threads)
+    _seed_everything(cfg.seed)
+    from .io.ply import read_gaussian_ply
+    from .scene.dataset import load_dataset
+
+    dataset = load_dataset(calib, downscale=cfg.downscale)
+    train_idx, test_idx = dataset.split("train"), dataset.split("test")
+    images = [torch.from_numpy(np.ascontiguousarray(im)) for im in dataset.images]
+    cameras = [camera_from_view(v) for v in dataset.views]
+    model = MODELS[cfg.model](read_gaussian_ply(init_ply), dataset, cfg)
+    session = _new_session(cfg, model, dataset, train_idx)
+
+    start_step = 0
+    if resume_from is not None:
+        start_step = _restore(session, cfg, resume_from, config)
+        _truncate_metrics(run_dir / METRICS, start_step)
+        info(f"train: resumed from {resume_from.name} (step {start_step})")
+    else:
+        (run_dir / METRICS).unlink(missing_ok=True)
+
+    info(f"train: {cfg.model}, {model.num_gaussians} Gaussians, {len(train_idx)} train / {len(test_idx)} test views "
+         f"({dataset.views[0].width}×{dataset.views[0].height}), steps {start_step + 1}..{cfg.max_steps}, "
+         f"seed {cfg.seed}")
+    t0 = time.perf_counter()
+    last_ckpt = resume_from
+    final_eval: dict[str, float] = {}
+    with open(run_dir / METRICS, "a", encoding="utf-8") as metrics_file, _SigintFlag() as sigint, \
+            progress(_stats_column()) as bar:
+        task = bar.add_task(f"train {cfg.run_name}", total=cfg.max_steps, completed=start_step, stats="")
+        for step in range(start_step + 1, cfg.max_steps + 1):
+            loss_value, train_psnr = _train_step(cfg, session, step, images, cameras)
+            if not math.isfinite(loss_value) or not _finite_params(session.optimizer):
+                what = "loss" if not math.isfinite(loss_value) else "parameters"
+                good = f"last good checkpoint {last_ckpt}" if last_ckpt else "no checkpoint was written yet"
+                _write_status(run_dir, record, "failed", error=f"non-finite {what} at step {step}")
+                raise UserError(f"training diverged: non-finite {what} at step {step}; {good} "
+                                "(lower the learning rates, then --resume or --force)", run_dir)
+            evaluate_now = cfg.eval_every and step % cfg.eval_every == 0 and step != cfg.max_steps
+            if step % cfg.log_every == 0 or evaluate_now or step == cfg.max_steps:
+                row = {"step": step, "loss": loss_value, "train_psnr": train_psnr,
+                       "num_gaussians": session.model.num_gaussians,
+                       "sh_degree": sh_degree_at(step, cfg.sh_degree_interval, cfg.max_sh_degree),
+                       "lr_means": session.optimizer.param_groups[0]["lr"]}
+                if evaluate_now or step == cfg.max_steps:
+                    final_eval = evaluate(session.model, cameras, images, test_idx, cfg, step)
+                    row.update(final_eval)
+                row["elapsed_s"] = round(time.perf_counter() - t0, 3)
+                metrics_file.write(json.dumps(row) + "\n")
+                metrics_file.flush()
+                bar.update(task, stats=_stats_text(row))
+            if step % cfg.checkpoint_every == 0 or step == cfg.max_steps or sigint.raised:
+                last_ckpt = save_checkpoint(ckpt_dir, step, session.payload(config))
+                prune_checkpoints(ckpt_dir, cfg.keep_checkpoints)
+            bar.update(task, completed=step)
+            if sigint.raised and step != cfg.max_steps:
+                _write_status(run_dir, record, "interrupted", step=step)
+                raise TrainingInterrupted(f"interrupted at step {step}; checkpoint written to {last_ckpt} "
+                                          "(continue with --resume)")
+
+    from .io.ply import write_gaussian_ply
+
+    write_gaussian_ply(run_dir / POINT_CLOUD, session.model.to_ply())
+    record.update({
+        "status": "done", "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "wall_s": round(time.perf_counter() - t0, 3),
+        "outputs": {"point_cloud": POINT_CLOUD, "metrics": METRICS,
+                    "checkpoint": str(last_ckpt.relative_to(run_dir)) if last_ckpt else None},
+        "result": {"steps": cfg.max_steps, "num_gaussians": session.model.num_gaussians, **final_eval},
+    })
+    atomic.write_json(run_dir / MANIFEST, record)
+    psnr_text = f", test PSNR {final_eval['test_psnr']:.2f} dB" if final_eval.get("test_psnr") is not None else ""
+    info(f"train: done, {session.model.num_gaussians} Gaussians{psnr_text} → {run_dir}")
+    return run_dir
+
+
+def _new_session(cfg: TrainConfig, model, dataset, train_idx: list[int]) -> _Session:
+    optimizer = torch.optim.Adam(model.param_groups(), lr=0.0, eps=1e-15)
+    scheduler = ExponentialDecay(optimizer, cfg.max_steps)
+    strategy = None
+    if getattr(model, "gaussians", None) is not None and cfg.densify.enabled:
+        strategy = DensityStrategy(cfg.densify, scene_extent(dataset), model.num_gaussians)
+    return _Session(model=model, optimizer=optimizer, scheduler=scheduler, strategy=strategy,
+                    sampler=ViewSampler(train_idx, cfg.seed),
+                    split_generator=torch.Generator().manual_seed(cfg.seed + 1))
+
+
+def _restore(session: _Session, cfg: TrainConfig, path: Path, config: dict[str, Any]) -> int:
+    data = load_checkpoint(path)
+    if data.get("config") != config:
+        raise UserError("checkpoint was written with another config; --force starts over", path)
+    if data.get("model_name") != session.model.name:
+        raise UserError(f"checkpoint holds model {data.get('model_name')!r}, not {session.model.name!r}", path)
+    session.model.load_state_dict(data["model"])
+    # parameters were replaced, so the optimiser is rebuilt on them before its state is loaded
+    session.optimizer = torch.optim.Adam(session.model.param_groups(), lr=0.0, eps=1e-15)
+    session.optimizer.load_state_dict(data["optimizer"])
+    session.scheduler = ExponentialDecay(session.optimizer, cfg.max_steps)
+    session.scheduler.load_state_dict(data["scheduler"])
+    if session.strategy is not None:
+        session.strategy.load_state_dict(data["strategy_state"])
+    rng = data["rng_states"]
+    set_global_rng_states(rng)
+    session.sampler.load_state_dict(rng["sampler"])
+    session.split_generator.set_state(rng["densify"])
+    return int(data["step"])
+
+
+def _train_step(cfg: TrainConfig, s: _Session, step: int, images, cameras) -> tuple[float, float]:
+    from .losses import photometric_loss
+    from .metrics import psnr
+
+    s.scheduler.set_step(step)
+    index = s.sampler.next()
+    camera, target = cameras[index], images[index]
+    render = s.model.render(camera, sh_degree=sh_degree_at(step, cfg.sh_degree_interval, cfg.max_sh_degree),
+                            backend=cfg.backend)
+    if s.strategy is not None:
+        s.strategy.step_pre_backward(render.means2d)
+    loss, _, _ = photometric_loss(render.rgb, target)
+    if cfg.fail_at_step is not None and step == cfg.fail_at_step:
+        loss = loss * float("nan")
+    loss_value = float(loss.detach())
+    if not math.isfinite(loss_value):
+        return loss_value, float("nan")
+    loss.backward()
+    if s.strategy is not None:
+        s.strategy.step_post_backward(step, render.means2d, render.radii, camera.width, camera.height)
+    s.optimizer.step()
+    s.optimizer.zero_grad(set_to_none=True)
+    if s.strategy is not None:
+        done = s.strategy.step_post_optimizer(step, s.model.gaussians, s.optimizer, s.split_generator)
+        if s.model.num_gaussians == 0:
+            raise UserError(f"density control pruned every Gaussian at step {step} ({done}); "
+                            "raise --prune-opacity or use --no-densify")
+    return loss_value, psnr(render.rgb.detach().clamp(0, 1), target)
+
+
+@torch.no_grad()
+def evaluate(model, cameras, images, indices: list[int], cfg: TrainConfig, step: int) -> dict[str, float]:
+    """Mean PSNR and SSIM over the held-out views at ``step``'s SH degree (renders clamped to [0, 1])."""
+    from .losses import ssim
+    from .metrics import psnr
+
+    if not indices:
+        return {"test_psnr": None, "test_ssim": None}
+    degree = sh_degree_at(step, cfg.sh_degree_interval, cfg.max_sh_degree)
+    psnrs, ssims = [], []
+    for i in indices:
+        rgb = model.render(cameras[i], sh_degree=degree, backend=cfg.backend).rgb.clamp(0, 1)
+        psnrs.append(psnr(rgb, images[i]))
+        if min(rgb.shape[:2]) >= 11:  # SSIM needs a whole 11×11 window
+            ssims.append(float(ssim(rgb, images[i])))
+    return {"test_psnr": float(np.mean(psnrs)), "test_ssim": float(np.mean(ssims)) if ssims else None}
+
+
+def _finite_params(optimizer: torch.optim.Optimizer) -> bool:
+    return all(bool(torch.isfinite(p).all()) for group in optimizer.param_groups for p in group["params"])
+
+
+def _seed_everything(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    random.seed(seed)
+
+
+def _clear(run_dir: Path) -> None:
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+
+
+def _diff(previous: dict, inputs: dict, config: dict) -> str:
+    parts = [f"input {k}" for k in sorted(set(inputs) | set(previous.get("inputs", {})))
+             if inputs.get(k) != previous.get("inputs", {}).get(k)]
+    old = previous.get("config", {})
+    for key in sorted(set(config) | set(old)):
+        if config.get(key) != old.get(key):
+            parts.append(f"{key}: {json.dumps(old.get(key))} → {json.dumps(config.get(key))}")
+    return "; ".join(parts) or "nothing"
+
+
+def _write_status(run_dir: Path, record: dict, status: str, **extra) -> None:
+    atomic.write_json(run_dir / MANIFEST, {**record, "status": status, **extra})
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    """Drop rows logged after ``step`` (they will be logged again by the resumed run)."""
+    if not path.exists():
+        return
+    rows = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            if json.loads(line).get("step", 0) <= step:
+                rows.append(line)
+        except json.JSONDecodeError:
+            break  # a line cut short by a kill: everything after it is gone too
+    atomic.write_text(path, "".join(r + "\n" for r in rows))
+
+
+def _stats_column():
+    from rich.progress import TextColumn
+
+    return TextColumn("{task.fields[stats]}")
+
+
+def _stats_text(row: dict[str, Any]) -> str:
+    text = f"loss {row['loss']:.4f}  PSNR {row['train_psnr']:.2f}  N {row['num_gaussians']}"
+    if row.get("test_psnr") is not None:
+        text += f"  test {row['test_psnr']:.2f} dB"
+    return text
+

@@ -1,0 +1,83 @@
+"""`scatter-recon train`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from ..options import force_opt, seed_opt, threads_opt, workspace_arg
+
+
+def _model_names() -> list[str]:
+    from pipelines.model.registry import MODELS
+
+    return sorted(MODELS)
+
+
+@click.command("train")
+@workspace_arg()
+@click.option("--model", type=click.Choice(_model_names()), default="3dgs", show_default=True,
+              help="What to train (see SPEC §4).")
+@click.option("--run", "run_name", default=None, metavar="NAME",
+              help="Output folder WORK/train/NAME (default: the model name).")
+@click.option("--max-steps", type=int, default=30_000, show_default=True, help="Optimiser steps.")
+@seed_opt
+@click.option("--backend", type=click.Choice(["auto", "cpu", "torch", "cuda"]), default="auto", show_default=True,
+              help="Rasterizer: native CPU kernel, plain-torch twin (slow), gsplat on CUDA, or auto.")
+@click.option("--downscale", type=int, default=1, show_default=True, help="Divide image size by this.")
+@click.option("--checkpoint-every", type=int, default=1000, show_default=True,
+              help="Write train/NAME/ckpts/step-*.pt every this many steps (and at the end).")
+@click.option("--eval-every", type=int, default=1000, show_default=True,
+              help="Test-view PSNR every this many steps (0: only at the end).")
+@click.option("--log-every", type=int, default=10, show_default=True, help="metrics.jsonl row every this many steps.")
+@click.option("--sh-degree-interval", type=int, default=1000, show_default=True,
+              help="Raise the SH degree by one every this many steps (up to 3).")
+@click.option("--densify/--no-densify", default=True, show_default=True, help="Adaptive density control.")
+@click.option("--refine-start", type=int, default=None, help="First densification after this step [500, scaled].")
+@click.option("--refine-stop", type=int, default=None, help="No densification from this step on [15000, scaled].")
+@click.option("--refine-every", type=int, default=None, help="Densify every this many steps [100, scaled].")
+@click.option("--reset-every", type=int, default=None, help="Opacity reset every this many steps [3000, scaled].")
+@click.option("--grad-threshold", type=float, default=None, help="View-space gradient to densify [2e-4].")
+@click.option("--prune-opacity", type=float, default=None, help="Prune below this opacity [0.005].")
+@click.option("--max-gaussians", type=int, default=None, help="Stop growing at this many Gaussians [0: no cap].")
+@click.option("--learn-background/--fixed-background", default=True, show_default=True,
+              help="Learn the background colour (starts at grey) or keep it at grey.")
+@click.option("--resume", is_flag=True, help="Continue an unfinished run from its newest checkpoint.")
+@threads_opt
+@force_opt
+def command(work: Path, model: str, run_name: str | None, max_steps: int, seed: int, backend: str,
+            downscale: int, checkpoint_every: int, eval_every: int, log_every: int, sh_degree_interval: int,
+            densify: bool, refine_start, refine_stop, refine_every, reset_every, grad_threshold, prune_opacity,
+            max_gaussians, learn_background: bool, resume: bool, num_threads, force: bool) -> None:
+    """Train a model on WORK (needs finished `calibrate` and `seed`); outputs in WORK/train/NAME/.
+
+    Step-counted density-control knobs default to the 3DGS schedule (tuned for 30k steps) compressed in
+    proportion for shorter runs; the resolved values are recorded in train/NAME/manifest.json.
+    Ctrl-C writes a checkpoint and stops; --resume continues exactly where it stopped.
+
+    \b
+    Examples:
+      scatter-recon train work/ --model 3dgs --max-steps 7000
+      scatter-recon train work/ --run quick --max-steps 2000 --eval-every 500 --downscale 2
+      scatter-recon train work/ --run quick --max-steps 2000 --eval-every 500 --downscale 2 --resume
+    """
+    from dataclasses import replace
+
+    from pipelines.common.errors import UserError
+    from pipelines.train import TrainConfig, default_densify, run
+
+    if max_steps < 1:
+        raise UserError(f"--max-steps must be at least 1, got {max_steps}")
+    knobs = {"refine_start": refine_start, "refine_stop": refine_stop, "refine_every": refine_every,
+             "reset_every": reset_every, "grad_threshold": grad_threshold, "prune_opacity": prune_opacity,
+             "max_gaussians": max_gaussians}
+    try:
+        strategy = replace(default_densify(max_steps), enabled=densify,
+                           **{k: v for k, v in knobs.items() if v is not None})
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    run(TrainConfig(work=work, model=model, run_name=run_name, max_steps=max_steps, seed=seed, backend=backend,
+                    downscale=downscale, checkpoint_every=checkpoint_every, eval_every=eval_every,
+                    log_every=log_every, sh_degree_interval=sh_degree_interval, densify=strategy,
+                    learn_background=learn_background, num_threads=num_threads, resume=resume, force=force))

@@ -1,0 +1,311 @@
+"""The train stage end to end on a tiny scene rendered from known Gaussians (no SfM needed).
+
+The scene: random Gaussians in a box, 16 cameras on a ring, 64×48 images rendered with this project's
+rasterizer; WORK/calibrate is a PINHOLE COLMAP text model of the true poses, WORK/seed/gaussians_init.ply
+the 3DGS initialisation from noisy copies of the true centres.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pipelines.common.atomic import write_json
+from pipelines.common.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
+from pipelines.common.errors import UserError
+
+from pipelines.raster import available_backends
+
+REPO = Path(__file__).resolve().parents[1]
+# the native kernel when it builds here (its backward is bitwise repeatable), else the plain-torch twin
+BACKEND = "cpu" if "cpu" in available_backends() else "torch"
+CLI = [sys.executable, "-m", "scattercli.main"]
+
+
+def _look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """[4, 4] world-to-camera (OpenCV axes: x right, y down, z forward) for a camera at ``center``."""
+    forward = target - center
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, np.array([0.0, 0.0, 1.0]))
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    rot = np.stack([right, down, forward])  # rows: camera axes in world coordinates
+    mat = np.eye(4)
+    mat[:3, :3] = rot
+    mat[:3, 3] = -rot @ center
+    return mat
+
+
+def make_workspace(work: Path, *, n_views: int = 16, width: int = 64, height: int = 48, n_gaussians: int = 200,
+                   seed: int = 0, backend: str = BACKEND) -> Path:
+    """Write WORK/calibrate (images + PINHOLE model + manifest) and WORK/seed (init PLY + manifest)."""
+    import cv2
+    from scipy.spatial.transform import Rotation
+
+    from pipelines.raster import Camera, GaussianParams, rasterize
+    from pipelines.seed import initial_gaussians
+
+    rng = np.random.default_rng(seed)
+    means = rng.uniform(-0.8, 0.8, (n_gaussians, 3))
+    colours = rng.uniform(0.1, 0.9, (n_gaussians, 3))
+    gt = GaussianParams(
+        means=torch.tensor(means, dtype=torch.float32),
+        quats=torch.tensor(rng.standard_normal((n_gaussians, 4)), dtype=torch.float32),
+        scales=torch.tensor(rng.uniform(0.04, 0.12, (n_gaussians, 3)), dtype=torch.float32),
+        opacities=torch.full((n_gaussians,), 0.8),
+    )
+    fx = fy = 0.9 * width
+    K = np.array([[fx, 0, width / 2], [0, fy, height / 2], [0, 0, 1.0]])
+    calib = work / "calibrate"
+    (calib / "images").mkdir(parents=True, exist_ok=True)
+    (calib / "sparse").mkdir(parents=True, exist_ok=True)
+    lines = []
+    for i in range(n_views):
+        angle = 2 * np.pi * i / n_views
+        center = np.array([3.0 * np.cos(angle), 3.0 * np.sin(angle), 0.8 + 0.4 * np.sin(3 * angle)])
+        w2c = _look_at(center, np.zeros(3))
+        cam = Camera(viewmat=torch.tensor(w2c, dtype=torch.float32), K=torch.tensor(K, dtype=torch.float32),
+                     width=width, height=height)
+        with torch.no_grad():
+            rgb = rasterize(gt, cam, torch.tensor(colours, dtype=torch.float32), backend=backend).colors
+        image = (rgb.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+        name = f"view_{i:03d}.png"
+        cv2.imwrite(str(calib / "images" / name), image[:, :, ::-1])
+        qx, qy, qz, qw = Rotation.from_matrix(w2c[:3, :3]).as_quat()
+        tx, ty, tz = w2c[:3, 3]
+        lines += [f"{i + 1} {qw:.17g} {qx:.17g} {qy:.17g} {qz:.17g} {tx:.17g} {ty:.17g} {tz:.17g} 1 {name}", ""]
+    (calib / "sparse" / "cameras.txt").write_text(f"1 PINHOLE {width} {height} {fx:.17g} {fy:.17g} "
+                                                  f"{width / 2:.17g} {height / 2:.17g}\n")
+    (calib / "sparse" / "images.txt").write_text("\n".join(lines) + "\n")
+    (calib / "sparse" / "points3D.txt").write_text("")
+    write_json(calib / "manifest.json", {"stage": "calibrate", "status": "done"})
+
+    from pipelines.io.ply import write_gaussian_ply
+
+    init_xyz = means + rng.normal(0, 0.02, means.shape)
+    init_rgb = np.clip(colours + rng.normal(0, 0.1, colours.shape), 0, 1)
+    write_gaussian_ply(work / "seed" / "gaussians_init.ply",
+                       initial_gaussians(init_xyz, init_rgb, np.zeros_like(init_xyz), sh_degree=3))
+    write_json(work / "seed" / "manifest.json", {"stage": "seed", "status": "done"})
+    return work
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory) -> Path:
+    return make_workspace(tmp_path_factory.mktemp("scene"))
+
+
+def _copy_scene(scene: Path, dest: Path) -> Path:
+    import shutil
+
+    for part in ("calibrate", "seed"):
+        shutil.copytree(scene / part, dest / part)
+    return dest
+
+
+def _cfg(work: Path, **kw):
+    from pipelines.model.strategy import DensifyConfig
+    from pipelines.train import TrainConfig
+
+    kw.setdefault("densify", DensifyConfig(refine_start=5, refine_stop=40, refine_every=10, reset_every=25))
+    base = dict(work=work, max_steps=30, checkpoint_every=10, eval_every=15, log_every=5, sh_degree_interval=10,
+                backend=BACKEND)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _final_params(run_dir: Path) -> dict[str, torch.Tensor]:
+    return load_checkpoint(latest_checkpoint(run_dir / "ckpts"))["model"]["gaussians"]
+
+
+# ---------------------------------------------------------------- stage behaviour
+
+
+def test_train_writes_record_metrics_and_ply(scene, tmp_path):
+    from pipelines.io.ply import read_gaussian_ply
+    from pipelines.train import run
+
+    work = _copy_scene(scene, tmp_path)
+    run_dir = run(_cfg(work))
+    assert run_dir == work / "train" / "3dgs"
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    assert manifest["status"] == "done"
+    assert set(manifest["inputs"]) == {"gaussians_init", "sparse"}
+    assert manifest["config"]["max_steps"] == 30 and manifest["config"]["densify"]["reset_every"] == 25
+    assert manifest["outputs"]["checkpoint"] == "ckpts/step-000000030.pt"
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [5, 10, 15, 20, 25, 30]
+    assert all({"step", "loss", "num_gaussians"} <= set(r) for r in rows)
+    assert [r["step"] for r in rows if "test_psnr" in r] == [15, 30]
+    assert rows[-1]["test_psnr"] == pytest.approx(manifest["result"]["test_psnr"])
+    assert max(r["num_gaussians"] for r in rows) > rows[0]["num_gaussians"]  # densification ran
+    ply = read_gaussian_ply(run_dir / "point_cloud.ply")
+    assert ply.sh_rest.shape[1:] == (15, 3) and len(ply) == rows[-1]["num_gaussians"]
+    # only the newest keep_checkpoints (3) checkpoints stay
+    assert [s for s, _ in list_checkpoints(run_dir / "ckpts")] == [10, 20, 30]
+
+
+def test_checkpoint_holds_everything_and_loads_weights_only(scene, tmp_path):
+    from pipelines.train import run
+
+    run_dir = run(_cfg(_copy_scene(scene, tmp_path), max_steps=10, densify=None))
+    path = latest_checkpoint(run_dir / "ckpts")
+    data = torch.load(path, weights_only=True)
+    assert data["format_version"] == 1 and data["step"] == 10
+    assert {"model", "optimizer", "scheduler", "strategy_state", "rng_states", "config"} <= set(data)
+    assert {"torch", "numpy", "python", "sampler", "densify"} <= set(data["rng_states"])
+    assert set(data["strategy_state"]) == {"grad2d", "count", "max_radii"}
+    assert [g["name"] for g in data["optimizer"]["param_groups"]] == [
+        "means", "sh_dc", "sh_rest", "opacity_logits", "log_scales", "quats", "background"]
+    assert not list((run_dir / "ckpts").glob(".*tmp"))
+
+
+def test_learning_improves_test_psnr(scene, tmp_path):
+    from pipelines.model.strategy import DensifyConfig
+    from pipelines.train import run
+
+    run_dir = run(_cfg(_copy_scene(scene, tmp_path), max_steps=80, eval_every=10,
+                       densify=DensifyConfig(enabled=False)))
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    psnrs = [r["test_psnr"] for r in rows if "test_psnr" in r]
+    assert psnrs[-1] > psnrs[0] + 1.0, psnrs
+
+
+def test_skip_force_and_unfinished(scene, tmp_path, capsys):
+    from pipelines.train import run
+
+    work = _copy_scene(scene, tmp_path)
+    run_dir = run(_cfg(work, max_steps=10, densify=None))
+    stamp = (run_dir / "point_cloud.ply").stat().st_mtime_ns
+    capsys.readouterr()
+    run(_cfg(work, max_steps=10, densify=None))
+    assert "up to date, skipped" in capsys.readouterr().err
+    assert (run_dir / "point_cloud.ply").stat().st_mtime_ns == stamp
+    run(_cfg(work, max_steps=10, densify=None, force=True))
+    assert (run_dir / "point_cloud.ply").stat().st_mtime_ns != stamp
+    # an unfinished run: the user must choose
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    write_json(run_dir / "manifest.json", {**manifest, "status": "running"})
+    with pytest.raises(UserError, match="--resume .* --force"):
+        run(_cfg(work, max_steps=10, densify=None))
+    with pytest.raises(UserError, match="cannot resume.*max_steps"):
+        run(_cfg(work, max_steps=12, densify=None, resume=True))
+
+
+def test_same_command_same_numbers(scene, tmp_path):
+    from pipelines.train import run
+
+    work = _copy_scene(scene, tmp_path)
+    a = run(_cfg(work, run_name="a"))
+    b = run(_cfg(work, run_name="b"))
+    pa, pb = _final_params(a), _final_params(b)
+    for name in pa:
+        assert torch.equal(pa[name], pb[name]), name
+    strip = lambda p: [{k: v for k, v in json.loads(l).items() if k != "elapsed_s"} for l in p.read_text().splitlines()]
+    assert strip(a / "metrics.jsonl") == strip(b / "metrics.jsonl")
+
+
+def test_nan_stops_with_step_and_keeps_last_good_checkpoint(scene, tmp_path):
+    from pipelines.train import run
+
+    work = _copy_scene(scene, tmp_path)
+    with pytest.raises(UserError, match=r"non-finite loss at step 25; last good checkpoint .*step-000000020\.pt"):
+        run(_cfg(work, fail_at_step=25))
+    run_dir = work / "train" / "3dgs"
+    assert latest_checkpoint(run_dir / "ckpts").name == "step-000000020.pt"
+    assert load_checkpoint(run_dir / "ckpts" / "step-000000020.pt")["step"] == 20
+    assert json.loads((run_dir / "manifest.json").read_text())["status"] == "failed"
+    # the hook is not part of the compared config: resuming without it finishes the run, as if never stopped
+    run(_cfg(work, resume=True))
+    reference = run(_cfg(work, run_name="ref"))
+    for name, value in _final_params(reference).items():
+        assert torch.equal(_final_params(run_dir)[name], value), name
+
+
+# ---------------------------------------------------------------- interruption through the CLI
+
+
+def _cli_args(work: Path, *extra: str) -> list[str]:
+    return [*CLI, "train", str(work), "--max-steps", "300", "--checkpoint-every", "20", "--eval-every", "100",
+            "--backend", BACKEND, "--refine-start", "10", "--refine-stop", "200", "--refine-every", "20",
+            "--reset-every", "100", "--sh-degree-interval", "50", "--num-threads", "1", *extra]
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(REPO), "COLUMNS": "120"}
+
+
+def _wait_for_checkpoint(proc: subprocess.Popen, ckpts: Path, timeout: float = 120.0) -> None:
+    t0 = time.monotonic()
+    while not list_checkpoints(ckpts):
+        assert proc.poll() is None, "training ended before its first checkpoint"
+        assert time.monotonic() - t0 < timeout, "no checkpoint appeared"
+        time.sleep(0.01)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(scene, tmp_path_factory) -> dict[str, torch.Tensor]:
+    work = _copy_scene(scene, tmp_path_factory.mktemp("ref"))
+    subprocess.run(_cli_args(work), check=True, env=_env(), capture_output=True, timeout=600)
+    return _final_params(work / "train" / "3dgs")
+
+
+def test_sigkill_then_resume_matches_uninterrupted_run(scene, tmp_path, uninterrupted):
+    work = _copy_scene(scene, tmp_path)
+    ckpts = work / "train" / "3dgs" / "ckpts"
+    proc = subprocess.Popen(_cli_args(work), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _wait_for_checkpoint(proc, ckpts)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+    killed_at = list_checkpoints(ckpts)[-1][0]
+    assert killed_at < 300, "the run finished before it was killed"
+    assert json.loads((work / "train" / "3dgs" / "manifest.json").read_text())["status"] == "running"
+
+    again = subprocess.run(_cli_args(work), env=_env(), capture_output=True, text=True, timeout=600)
+    assert again.returncode == 2 and "--resume" in again.stderr
+    done = subprocess.run(_cli_args(work, "--resume"), env=_env(), capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert f"resumed from step-{killed_at:09d}.pt" in done.stderr
+    final = _final_params(work / "train" / "3dgs")
+    for name, value in uninterrupted.items():
+        assert torch.equal(final[name], value), name
+    rows = [json.loads(line) for line in (work / "train" / "3dgs" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == list(range(10, 301, 10))  # no duplicated or missing rows
+
+
+def test_ctrl_c_writes_checkpoint_and_exits_cleanly(scene, tmp_path, uninterrupted):
+    work = _copy_scene(scene, tmp_path)
+    run_dir = work / "train" / "3dgs"
+    proc = subprocess.Popen(_cli_args(work), env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _wait_for_checkpoint(proc, run_dir / "ckpts")
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    error_lines = [line for line in err.splitlines() if "error" in line or "Traceback" in line]
+    assert len(error_lines) == 1 and "interrupted at step" in error_lines[0], err
+    step = int(error_lines[0].split("interrupted at step ")[1].split(";")[0])
+    assert latest_checkpoint(run_dir / "ckpts").name == f"step-{step:09d}.pt"
+    assert json.loads((run_dir / "manifest.json").read_text())["status"] == "interrupted"
+    done = subprocess.run(_cli_args(work, "--resume"), env=_env(), capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    final = _final_params(run_dir)
+    for name, value in uninterrupted.items():
+        assert torch.equal(final[name], value), name
+
+
+def test_poisoned_learning_rate_stops_at_step_one(scene, tmp_path):
+    from pipelines.model.registry import GaussianLearningRates
+    from pipelines.train import run
+
+    work = _copy_scene(scene, tmp_path)
+    with pytest.raises(UserError, match="non-finite parameters at step 1; no checkpoint was written yet"):
+        run(_cfg(work, learning_rates=GaussianLearningRates(opacity=float("inf"))))
