@@ -1,4 +1,4 @@
-# make demo   set up .venv and run the main job on the bundled fog sample (sample_data/fog)
+# make demo   set up .venv and run the main job on the bundled fog sample: calibrate, seed, train
 # make test   set up .venv and run the test suite (what .ci/run calls)
 # make bench  run the benchmarks (one JSON line each)
 
@@ -32,9 +32,12 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -c "import torch, open3d, pycolmap, cv2; print('torch', torch.__version__, '| pycolmap', pycolmap.__version__, '| open3d', open3d.__version__)"
 	@touch $(STAMP)
 
+DEMO_STEPS ?= 2000
+
 demo: setup
 	$(BIN)/scatter-recon calibrate $(DEMO_SCENE)/images -o $(DEMO_WORK)
 	$(BIN)/scatter-recon seed $(DEMO_WORK)
+	$(BIN)/scatter-recon train $(DEMO_WORK) --model 3dgs --max-steps $(DEMO_STEPS) --eval-every 500
 
 test: setup
 	$(BIN)/python -m pytest -q -p no:cacheprovider tests

@@ -287,7 +287,7 @@ def run(cfg: TrainConfig) -> Path:
     last_ckpt = resume_from
     final_eval: dict[str, float] = {}
     with open(run_dir / METRICS, "a", encoding="utf-8") as metrics_file, _SigintFlag() as sigint, \
-            progress(_stats_column()) as bar:
+            progress() as bar:
         task = bar.add_task(f"train {cfg.run_name}", total=cfg.max_steps, completed=start_step, stats="")
         for step in range(start_step + 1, cfg.max_steps + 1):
             loss_value, train_psnr = _train_step(cfg, session, step, images, cameras)
@@ -456,12 +456,6 @@ def _truncate_metrics(path: Path, step: int) -> None:
         except json.JSONDecodeError:
             break  # a line cut short by a kill: everything after it is gone too
     atomic.write_text(path, "".join(r + "\n" for r in rows))
-
-
-def _stats_column():
-    from rich.progress import TextColumn
-
-    return TextColumn("{task.fields[stats]}")
 
 
 def _stats_text(row: dict[str, Any]) -> str:

@@ -11,7 +11,6 @@ from rich.progress import (
     MofNCompleteColumn,
     Progress,
     ProgressColumn,
-    TaskProgressColumn,
     TextColumn,
     TimeElapsedColumn,
     TimeRemainingColumn,
@@ -56,18 +55,32 @@ class RateColumn(ProgressColumn):
         return Text("-- it/s" if speed is None else f"{speed:.2f} it/s", style="progress.data.speed")
 
 
+class StageProgress(Progress):
+    """A Progress whose tasks may carry a ``stats`` field (loss, PSNR, ...) shown on a line of its own,
+    so that a narrow terminal never squeezes the bar, the rate or the ETA."""
+
+    def get_renderables(self):
+        yield self.make_tasks_table(self.tasks)
+        for task in self.tasks:
+            stats = task.fields.get("stats")
+            if stats:
+                yield Text(f"  {stats}", style="dim")
+
+
 def progress(*extra_columns) -> Progress:
-    """A progress bar with count, rate and ETA (``with progress() as p: t = p.add_task(...)``)."""
-    return Progress(
+    """A progress bar with count, rate and ETA (``with progress() as p: t = p.add_task(...)``).
+
+    ``p.add_task(..., stats="...")`` / ``p.update(task, stats="...")`` show a line of stage statistics.
+    """
+    return StageProgress(
         TextColumn("[bold]{task.description}"),
-        BarColumn(),
+        BarColumn(bar_width=20),
         MofNCompleteColumn(),
-        TaskProgressColumn(),
         RateColumn(),
-        *extra_columns,
         TimeElapsedColumn(),
         TextColumn("eta"),
         TimeRemainingColumn(),
+        *extra_columns,  # stage-specific fields (loss, PSNR, ...) last: a narrow terminal cuts them first
         console=console,
         transient=False,
         disable=console.quiet,

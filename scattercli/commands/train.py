@@ -36,7 +36,7 @@ def _model_names() -> list[str]:
 @click.option("--densify/--no-densify", default=True, show_default=True, help="Adaptive density control.")
 @click.option("--refine-start", type=int, default=None, help="First densification after this step [500, scaled].")
 @click.option("--refine-stop", type=int, default=None, help="No densification from this step on [15000, scaled].")
-@click.option("--refine-every", type=int, default=None, help="Densify every this many steps [100, scaled].")
+@click.option("--refine-every", type=int, default=None, help="Densify every this many steps [100].")
 @click.option("--reset-every", type=int, default=None, help="Opacity reset every this many steps [3000, scaled].")
 @click.option("--grad-threshold", type=float, default=None, help="View-space gradient to densify [2e-4].")
 @click.option("--prune-opacity", type=float, default=None, help="Prune below this opacity [0.005].")
