@@ -5,8 +5,15 @@
 Prints one JSON line per configuration (medians after warm-up, torch.set_num_threads(2)):
 config, native_fwd_ms, native_fwdbwd_ms, twin_fwd_ms, twin_fwdbwd_ms, ratio (twin / native, fwd+bwd),
 pairs (pixel-Gaussian pairs of the tile lists, i.e. the candidates the rules consider),
-pairs_composited (pairs that passed the 1/255 test and were blended), mean_footprint_px, peak_rss_mb,
-plus native_fwdbwd_ms_1thread / twin_fwdbwd_ms_1thread and the 1-minute load average.
+pairs_composited (pairs that passed the 1/255 test and were blended), mean_footprint_px,
+native_peak_rss_mb / twin_peak_rss_mb, peak_rss_mb (= native_peak_rss_mb), rss_baseline_mb, plus
+native_fwdbwd_ms_1thread / twin_fwdbwd_ms_1thread and the 1-minute load average.
+
+Memory: each backend is timed in its own child process (this script with the hidden --child option), so
+that its peak resident set (ru_maxrss) is its own: interpreter, torch, the scene and everything that
+backend's forward and forward+backward allocate, and nothing of the other backend (the twin's autograd
+graph alone takes GBs at 100k). rss_baseline_mb is the native child's peak before its first render
+(interpreter, torch, extension, scene), i.e. the part of the peak that is not the rasterizer's.
 
 Scene: Gaussians uniform over the view frustum (depth 2..6), random rotations, mild anisotropy, opacity
 U(0.05, 1), each sized so that its footprint (pixels where alpha >= 1/255) is log-uniform in 5..50 px.
@@ -20,6 +27,8 @@ import math
 import os
 import resource
 import statistics
+import subprocess
+import sys
 import time
 
 import torch
@@ -60,42 +69,81 @@ def time_ms(fn, reps: int, warmup: int = 2) -> float:
     return statistics.median(samples)
 
 
-def bench(config: str, reps: int, twin_reps: int) -> dict:
+def parse_config(config: str) -> tuple[int, int, int]:
     count, size = config.split("@")
     n = int(float(count.rstrip("k")) * 1000) if count.endswith("k") else int(count)
     width, height = (int(v) for v in size.split("x"))
+    return n, width, height
+
+
+def peak_rss_mb() -> float:
+    # ru_maxrss is in KiB on Linux: the peak of this (child) process
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+
+
+def bench_backend(config: str, backend: str, reps: int, twin_reps: int) -> dict:
+    """Timings of one backend ("native" or "twin") and this process's peak RSS; run in a child process."""
+    n, width, height = parse_config(config)
     gp, colors, camera = make_scene(n, width, height)
     leaves = [t.clone().requires_grad_(True) for t in (gp.means, gp.quats, gp.scales, gp.opacities, colors)]
     gp_grad = GaussianParams(*leaves[:4])
 
-    def forward(backend: str):
+    def forward(which: str):
         def run():
             with torch.no_grad():
-                rasterize(gp, camera, colors, backend=backend)
+                rasterize(gp, camera, colors, backend=which)
         return run
 
-    def forward_backward(backend: str):
+    def forward_backward(which: str):
         def run():
             for leaf in leaves:
                 leaf.grad = None
-            out = rasterize(gp_grad, camera, leaves[4], backend=backend)
+            out = rasterize(gp_grad, camera, leaves[4], backend=which)
             (out.colors.sum() + out.depth.sum() + out.alpha.sum()).backward()
         return run
 
-    native.load_extension()
-    result = {"config": config}
-    result["native_fwd_ms"] = round(time_ms(forward("cpu"), reps), 3)
-    result["native_fwdbwd_ms"] = round(time_ms(forward_backward("cpu"), reps), 3)
-    result["twin_fwd_ms"] = round(time_ms(forward("torch"), twin_reps, warmup=1), 1)
-    result["twin_fwdbwd_ms"] = round(time_ms(forward_backward("torch"), twin_reps, warmup=1), 1)
-    result["ratio"] = round(result["twin_fwdbwd_ms"] / result["native_fwdbwd_ms"], 1)
+    result = {}
+    if backend == "native":
+        native.load_extension()
+        result["rss_baseline_mb"] = peak_rss_mb()
+        name, n_reps, warmup, digits = "cpu", reps, 2, 3
+    else:
+        name, n_reps, warmup, digits = "torch", twin_reps, 1, 1
+    result["fwd_ms"] = round(time_ms(forward(name), n_reps, warmup=warmup), digits)
+    result["fwdbwd_ms"] = round(time_ms(forward_backward(name), n_reps, warmup=warmup), digits)
     # the same on one thread: on a shared machine two OpenMP threads stall at every barrier whenever
     # the other core is busy, which hurts the twin's many tiny ops most; these keys show that effect
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    result["native_fwdbwd_ms_1thread"] = round(time_ms(forward_backward("cpu"), reps), 3)
-    result["twin_fwdbwd_ms_1thread"] = round(time_ms(forward_backward("torch"), twin_reps, warmup=1), 1)
+    result["fwdbwd_ms_1thread"] = round(time_ms(forward_backward(name), n_reps, warmup=warmup), digits)
     torch.set_num_threads(threads)
+    result["peak_rss_mb"] = peak_rss_mb()
+    return result
+
+
+def run_child(config: str, backend: str, args: argparse.Namespace) -> dict:
+    cmd = [sys.executable, os.path.abspath(__file__), "--child", backend, "--config", config,
+           "--reps", str(args.reps), "--twin-reps", str(args.twin_reps), "--threads", str(args.threads)]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise RuntimeError(f"benchmark child {backend} {config} failed:\n{proc.stderr}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def bench(config: str, args: argparse.Namespace) -> dict:
+    nat = run_child(config, "native", args)
+    twin = run_child(config, "twin", args)
+    result = {"config": config}
+    result["native_fwd_ms"] = nat["fwd_ms"]
+    result["native_fwdbwd_ms"] = nat["fwdbwd_ms"]
+    result["twin_fwd_ms"] = twin["fwd_ms"]
+    result["twin_fwdbwd_ms"] = twin["fwdbwd_ms"]
+    result["ratio"] = round(result["twin_fwdbwd_ms"] / result["native_fwdbwd_ms"], 1)
+    result["native_fwdbwd_ms_1thread"] = nat["fwdbwd_ms_1thread"]
+    result["twin_fwdbwd_ms_1thread"] = twin["fwdbwd_ms_1thread"]
+    # scene statistics, here in the parent (they are no backend's memory)
+    n, width, height = parse_config(config)
+    gp, colors, camera = make_scene(n, width, height)
     pairs, composited = native.count_pairs(gp, camera)
     result["pairs"] = pairs
     result["pairs_composited"] = composited
@@ -105,8 +153,10 @@ def bench(config: str, reps: int, twin_reps: int) -> dict:
         det_conic = proj.conics[:, 0] * proj.conics[:, 2] - proj.conics[:, 1] ** 2
         area = 2 * math.pi * torch.log(255 * gp.opacities) / torch.sqrt(det_conic)
         result["mean_footprint_px"] = round(float(area[proj.radii > 0].mean()), 1)
-    # ru_maxrss is in KiB on Linux; the peak of the whole process, twin included
-    result["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+    result["peak_rss_mb"] = nat["peak_rss_mb"]  # the native path's: its own child process
+    result["native_peak_rss_mb"] = nat["peak_rss_mb"]
+    result["twin_peak_rss_mb"] = twin["peak_rss_mb"]
+    result["rss_baseline_mb"] = nat["rss_baseline_mb"]
     result["threads"] = torch.get_num_threads()
     result["load_avg_1m"] = round(os.getloadavg()[0], 2)  # other processes on the machine while measuring
     return result
@@ -118,10 +168,15 @@ def main() -> None:
     parser.add_argument("--reps", type=int, default=15)
     parser.add_argument("--twin-reps", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--child", choices=("native", "twin"), help=argparse.SUPPRESS)
+    parser.add_argument("--config", help=argparse.SUPPRESS)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.child:
+        print(json.dumps(bench_backend(args.config, args.child, args.reps, args.twin_reps)), flush=True)
+        return
     for config in args.configs.split(","):
-        print(json.dumps(bench(config, args.reps, args.twin_reps)), flush=True)
+        print(json.dumps(bench(config, args)), flush=True)
 
 
 if __name__ == "__main__":

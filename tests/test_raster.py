@@ -140,9 +140,10 @@ def test_native_float64_inputs_and_no_grad():
     assert grads["means"].dtype == torch.float64 and bool(torch.isfinite(grads["means"]).all())
 
 
-def test_native_deterministic_across_thread_counts():
+@pytest.mark.parametrize("n", [1500, 9000])  # 9000: above the size where the per-Gaussian loops go parallel
+def test_native_deterministic_across_thread_counts(n):
     camera = make_camera(80, 64, pose_seed=11)
-    gp, colors = random_scene(1500, camera, 3, seed=11)
+    gp, colors = random_scene(n, camera, 3, seed=11)
     saved = torch.get_num_threads()
     results = []
     try:
@@ -155,6 +156,36 @@ def test_native_deterministic_across_thread_counts():
     assert torch.equal(o1.colors, o2.colors) and torch.equal(o1.depth, o2.depth)
     for name in g1:
         assert torch.equal(g1[name], g2[name]), name
+
+
+@pytest.mark.parametrize(
+    "kind, tile_size",
+    [("needles", 16), ("needles", 32), ("large", 16), ("large", 8), ("dense", 16), ("dense", 32)],
+)
+def test_native_matches_twin_extreme_footprints(kind, tile_size):
+    """Footprints the native kernel's per-row chord bounds must still cover exactly: thin needles at every
+    angle, Gaussians wider than a tile, and a dense opaque scene where most pixels hit the stop rule."""
+    camera = make_camera(72, 56, pose_seed=21)
+    seed = {"needles": 21, "large": 22, "dense": 23}[kind]
+    if kind == "needles":
+        gp, colors = random_scene(600, camera, 3, seed, px_sigma=(0.5, 6.0))
+        squash = torch.tensor([6.0, 0.08, 1.0])  # one long axis, one very short one
+        gp = GaussianParams(gp.means, gp.quats, gp.scales * squash, gp.opacities)
+    elif kind == "large":
+        gp, colors = random_scene(150, camera, 3, seed, px_sigma=(4.0, 14.0))
+    else:
+        gp, colors = random_scene(2500, camera, 3, seed, px_sigma=(1.0, 5.0))
+        gp = GaussianParams(gp.means, gp.quats, gp.scales, 0.6 + 0.39 * gp.opacities)
+    ref, ref_grads = render_with_grads("torch", gp, colors, camera, None, tile_size, seed)
+    nat, nat_grads = render_with_grads("cpu", gp, colors, camera, None, tile_size, seed)
+    torch.testing.assert_close(nat.colors, ref.colors, rtol=1e-5, atol=2e-5)
+    torch.testing.assert_close(nat.alpha, ref.alpha, rtol=1e-5, atol=2e-5)
+    torch.testing.assert_close(nat.depth, ref.depth, rtol=1e-4, atol=1e-4)
+    for name in ("means", "quats", "scales", "opacities", "colors", "means2d"):
+        ref_g, nat_g = ref_grads[name], nat_grads[name]
+        scale = float(ref_g.abs().max())
+        assert scale > 0, name
+        torch.testing.assert_close(nat_g, ref_g, rtol=1e-3, atol=2e-4 * scale, msg=lambda m: f"{name}: {m}")
 
 
 # ------------------------------------------------------------------------------------------------

@@ -13,9 +13,12 @@ Vectorisation evidence (GCC 12.2, x86-64-v3, this revision). The tile rows are w
 extensions, 8 float lanes (one ymm register under AVX2, two xmm under x86-64-v2): an earlier `omp simd`
 version was reported by -fopt-info-vec-optimized as "loop vectorized using 32 byte vectors", yet perf
 annotate showed it running through the scalar alignment-peel copy (vmulss/vaddss hot), 3x slower.
-Now `objdump -d` of the 16x16 instantiations shows 125 ymm instructions in forward_tiles<16> (51
-packed vmulps/vaddps/vsubps/vdivps/vcmpps/vblendvps) and 209 in backward_tiles<16> (85), and perf
-annotate puts the forward's hot samples on ymm vmulps/vaddps/vcmpleps/vblendvps. The loops left to
+Now `objdump -d` of the 16x16 instantiations (GCC 12, the per-row chord bounds and two-chunk steps of
+this revision) shows 261 ymm instructions in forward_tiles<16> (131 packed vmulps/vaddps/vsubps/vdivps/
+vcmpps/vblendvps/vsqrtps/vroundps) and 426 in backward_tiles<16> (215, 12 of them the vhaddps of the
+per-entry lane reduction), and perf annotate (cpu-clock, 20k Gaussians at 160x120) puts over 60%
+of the samples of each on ymm instructions, the hottest in the exp polynomial; most of the
+rest is scalar code (per-entry set-up, row chords, chunk lists, loop control). The loops left to
 the auto-vectoriser (generic tile sizes, tile set-up, the quaternion/matrix code) are still reported
 by -fopt-info-vec-optimized, e.g. "loop vectorized using 32 byte vectors" for the generic forward and
 backward pixel rows; `python -m pipelines.raster.native --vec-report` prints the current report.
@@ -127,19 +130,20 @@ class _NativeRasterize(torch.autograd.Function):
                 row_extent, setup: _Setup):
         ext = load_extension()
         (color, depth, alpha, final_T, last_entry, tile_offsets, flat_gid, flat_src, depth_order,
-         gauss_offsets, _) = ext.rasterize_forward(
+         gauss_offsets, _, chunk_start, chunk_list) = ext.rasterize_forward(
             means2d.detach(), conics, depths, radii, rects, row_extent, opacities.detach(),
             colors.detach(), setup.width, setup.height, setup.tile_size, setup.num_threads)
         ctx.setup = setup
         ctx.save_for_backward(means, quats, scales, opacities, colors, means2d, conics, depths, radii,
                               row_extent, final_T, last_entry, tile_offsets, flat_gid, flat_src,
-                              depth_order, gauss_offsets)
+                              depth_order, gauss_offsets, chunk_start, chunk_list)
         return color, depth, alpha
 
     @staticmethod
     def backward(ctx, grad_color, grad_depth, grad_alpha):
         (means, quats, scales, opacities, colors, means2d, conics, depths, radii, row_extent, final_T,
-         last_entry, tile_offsets, flat_gid, flat_src, depth_order, gauss_offsets) = ctx.saved_tensors
+         last_entry, tile_offsets, flat_gid, flat_src, depth_order, gauss_offsets, chunk_start,
+         chunk_list) = ctx.saved_tensors
         setup: _Setup = ctx.setup
         ext = load_extension()
         h, w, c = setup.height, setup.width, colors.shape[1]
@@ -151,7 +155,7 @@ class _NativeRasterize(torch.autograd.Function):
             means2d.detach(), conics, depths, row_extent, opacities.detach(), colors.detach(), final_T,
             last_entry, tile_offsets, flat_gid, flat_src, depth_order, gauss_offsets,
             dense(grad_color, (h, w, c)), dense(grad_depth, (h, w)), dense(grad_alpha, (h, w)),
-            setup.tile_size, setup.num_threads)
+            chunk_start, chunk_list, setup.tile_size, setup.num_threads)
         d_means, d_quats, d_scales = ext.project_backward(
             means.detach(), quats.detach(), scales.detach(), *setup.camera_args(), radii, d_means2d,
             d_conics, d_depths, setup.num_threads)

@@ -7,14 +7,21 @@
 //   project()            per Gaussian (OpenMP, static): mean2d, conic, depth, radius, tile rect, row extent
 //   rasterize_forward()  binning (radix sort by depth, then a stable counting sort by tile), then one
 //                        tile per task (OpenMP, schedule(dynamic)); inside a tile the Gaussians are walked
-//                        front to back; each touches only the rows and 8-pixel chunks of its tile that
-//                        can reach alpha >= 1/255 (an exact bound, see project()), 8 pixels per SIMD
+//                        front to back; each touches only the 8-pixel chunks of its tile that can reach
+//                        alpha >= 1/255: per pixel row the chord of the ellipse d^T conic d <= 2 ln(255 o)
+//                        (row_chord, a conservative bound; every touched pixel is still tested), one
+//                        unaligned chunk where the chord is at most 8 px wide. An entry's chunks are
+//                        listed first (collect_chunks) and then run two at a time, 8 pixels per SIMD
 //                        operation (GCC vector extensions; native.py records the evidence); exp is an
 //                        inlined polynomial because libm's expf does not vectorise without -ffast-math,
 //                        which we do not use (it would break the NaN/inf checks).
 //   rasterize_backward() the reverse walk of the 3DGS paper: T is recovered by dividing by (1 - alpha),
-//                        suffix sums carry colour and depth; each (tile, Gaussian) entry writes its own
-//                        gradient slot, slots are summed per Gaussian afterwards, so no atomics.
+//                        suffix sums carry colour and depth; it walks the chunk lists the forward kept
+//                        (chunk_start / chunk_list: no row chords recomputed), lane
+//                        accumulators per entry, reduced once per entry (lane_sums8, a fixed order);
+//                        each (tile, Gaussian) entry writes its own gradient slot (every slot exactly
+//                        once, no zero fill of the buffer), slots are summed per Gaussian afterwards in
+//                        rank order, so no atomics and the same bits for any thread count.
 //   project_backward()   conic -> cov2d -> (J, cov_cam) -> cov3d -> quats / scales, mean2d / z -> means.
 //
 // Denormals: exp's argument is clamped to [-12, 0] (exp(-12) < 1/255, so clamped pixels are skipped
@@ -30,6 +37,7 @@
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
+#include <mutex>
 #include <vector>
 
 #include <omp.h>
@@ -49,11 +57,15 @@ constexpr float kTransMin = 1e-4f;
 constexpr float kQuatEps = 1e-12f;
 constexpr float kPowerFloor = -12.0f;
 constexpr float kRowPad = 1.0f;  // px of slack on the row range, far above float rounding
+constexpr float kColPad = 0.5f;  // px of slack on a row's chord of the alpha >= 1/255 ellipse
+constexpr float kChordSlack = 1e-3f;  // relative (and absolute) slack on that ellipse's bound k
 constexpr int kSlotBase = 7;
-// Per-Gaussian loops (projection, entry lists, slot sums) take ~0.1 us per item; below this size a
-// parallel region costs more than it saves, and on a busy machine each region can stall for a
-// scheduler slice waiting for its second thread.
-constexpr int64_t kMinParallelItems = 50000;     // mean2d(2) conic(3) opacity(1) depth(1), then the colour channels
+// Per-Gaussian loops (projection and its backward, entry lists, slot sums) take 0.03-0.1 us per item;
+// an OpenMP region costs a few us on an idle machine, so they run in parallel from this size on.
+// (Measured at 20k Gaussians on 2 idle cores: the parallel projection and projection backward save
+// about 1.5 ms per forward+backward.) On a machine whose other cores are busy a region can stall for a
+// scheduler slice waiting for its second thread; callers there should set fewer threads.
+constexpr int64_t kMinParallelItems = 4096;
 
 // Sets FTZ/DAZ for the lifetime of the object in the calling thread.
 struct FlushDenormals {
@@ -135,11 +147,6 @@ inline void vstore_i(int32_t* p, vi8 v) { std::memcpy(p, &v, sizeof(v)); }
 // same operand order and NaN behaviour as std::min / std::max
 inline vf8 vmin(vf8 a, vf8 b) { return b < a ? b : a; }
 inline vf8 vmax(vf8 a, vf8 b) { return a < b ? b : a; }
-inline float hsum(vf8 v) {
-  float s = 0.0f;
-  for (int i = 0; i < kLanes; ++i) s += v[i];
-  return s;
-}
 // number of true lanes of a comparison mask (lanes are -1 or 0)
 inline int count_true(vi8 m) {
 #if defined(__AVX__)
@@ -172,6 +179,139 @@ inline int clamp_to_int(float v, int lo, int hi) {
   if (!(v > static_cast<float>(lo))) return lo;
   if (!(v < static_cast<float>(hi))) return hi;
   return static_cast<int>(v);
+}
+
+// The tile-relative columns lo..hi of one pixel row that can reach alpha >= 1/255, i.e. the row's chord of
+// the ellipse d^T conic d <= kq (kq: 2 ln(255 opacity) plus kChordSlack, see project()), widened by
+// kColPad px and cut to the bounding columns blo..bhi. mx_rel = mean2d.x - 0.5 - tile x0, so that
+// column k lies at dx = k - mx_rel; dy as in the pixel loops. Pixels outside have alpha < 1/255 (the
+// pixel loops still test every pixel they touch, so this only has to be conservative). false: none.
+inline bool row_chord(float dy, float mx_rel, float ca, float cb, float cc, float kq, int blo, int bhi,
+                      int& lo, int& hi) {
+  const float q = cb * dy;
+  const float disc = q * q - ca * (cc * dy * dy - kq);
+  if (disc < 0.0f) return false;
+  const float s = std::sqrt(disc);
+  const float left = mx_rel + (-q - s) / ca, right = mx_rel + (-q + s) / ca;
+  if (!(std::isfinite(left) && std::isfinite(right))) {  // degenerate conic: keep the bounding columns
+    lo = blo;
+    hi = bhi;
+    return blo <= bhi;
+  }
+  lo = clamp_to_int(std::ceil(left - kColPad), blo, bhi + 1);
+  hi = clamp_to_int(std::floor(right + kColPad), blo - 1, bhi);
+  return lo <= hi;
+}
+
+// First 8-pixel chunk of a row's columns lo..hi: a span narrower than 8 px is one (possibly unaligned)
+// chunk; a wider one is walked in aligned chunks up to hi. Chunks never overlap.
+inline int first_chunk(int lo, int hi, int ts) {
+  return hi - lo < kLanes ? std::min(lo, ts - kLanes) : lo / kLanes * kLanes;
+}
+
+// One 8-pixel chunk of an entry's work: offset in the tile buffers, tile row, x of its first pixel, dy.
+struct ChunkJob {
+  int off, row;
+  float x, dy;
+};
+
+// Columns lo[i]..hi[i] (empty: lo > hi) of rows r_lo + i, i < n <= 8, as row_chord gives them but 8 rows at
+// a time (AVX; else row_chord itself). The vector form multiplies by 1 / ca instead of dividing, a
+// difference far inside kColPad; like row_chord it keeps the bounding columns where the chord is not
+// finite, so both are conservative.
+inline void row_chords8(int n, int r_lo, int y0, float my, float mx_rel, float ca, float cb, float cc, float kq,
+                        int blo, int bhi, int32_t* lo, int32_t* hi, float* dy_out) {
+#if defined(__AVX__)
+  (void)n;
+  const vf8 zero = splat(0.0f);
+  const vf8 dy = ((kLaneIndex + static_cast<float>(y0 + r_lo)) + 0.5f) - my;
+  const vf8 q = cb * dy;
+  const vf8 disc = q * q - ca * (cc * dy * dy - kq);
+  const vi8 has_chord = ~(disc < zero);  // NaN: keep the row (bounding columns below)
+  const vf8 s = (vf8)_mm256_sqrt_ps((__m256)disc);
+  const float inv_ca = 1.0f / ca;
+  const vf8 left = mx_rel + (-q - s) * inv_ca, right = mx_rel + (-q + s) * inv_ca;
+  const vi8 finite = (left > splat(-1e9f)) & (left < splat(1e9f)) & (right > splat(-1e9f)) & (right < splat(1e9f));
+  const vf8 lo_c = (vf8)_mm256_ceil_ps((__m256)(left - kColPad));
+  const vf8 hi_f = (vf8)_mm256_floor_ps((__m256)(right + kColPad));
+  const vf8 flo = splat(static_cast<float>(blo)), fhi = splat(static_cast<float>(bhi));
+  vf8 lo_v = vmin(vmax(lo_c, flo), fhi + 1.0f);
+  vf8 hi_v = vmin(vmax(hi_f, flo - 1.0f), fhi);
+  lo_v = finite ? lo_v : flo;
+  hi_v = finite ? hi_v : fhi;
+  lo_v = has_chord ? lo_v : fhi + 1.0f;
+  hi_v = has_chord ? hi_v : flo - 1.0f;
+  vstore_i(lo, __builtin_convertvector(lo_v, vi8));
+  vstore_i(hi, __builtin_convertvector(hi_v, vi8));
+  vstore(dy_out, dy);
+#else
+  for (int i = 0; i < n; ++i) {
+    const float dy = (static_cast<float>(y0 + r_lo + i) + 0.5f) - my;
+    int l, h;
+    if (!row_chord(dy, mx_rel, ca, cb, cc, kq, blo, bhi, l, h)) {
+      l = bhi + 1;
+      h = blo - 1;
+    }
+    lo[i] = l;
+    hi[i] = h;
+    dy_out[i] = dy;
+  }
+#endif
+}
+
+// The chunks of one entry, rows r_lo..r_hi with row_key[r] > key_min (rows with pixels left), each row's
+// chord (row_chords8) walked as first_chunk() says; an odd count is padded with a dummy chunk at offset
+// P, row ts (the caller's buffers have a chunk there that it never reads out). Returns the (even)
+// count; jobs needs room for P / 8 + 4.
+inline int collect_chunks(ChunkJob* jobs, int r_lo, int r_hi, const int32_t* row_key, int32_t key_min, int y0, float my,
+                          float mx_rel, float ca, float cb, float cc, float kq, int c_lo, int c_hi, int x0,
+                          int ts, int P) {
+  int nj = 0;
+  alignas(32) int32_t lo[kLanes], hi[kLanes];
+  alignas(32) float dys[kLanes];
+  for (int r0 = r_lo; r0 <= r_hi; r0 += kLanes) {
+    const int n = std::min(kLanes, r_hi - r0 + 1);
+    row_chords8(n, r0, y0, my, mx_rel, ca, cb, cc, kq, c_lo, c_hi, lo, hi, dys);
+    for (int i = 0; i < n; ++i) {
+      const int r = r0 + i;
+      const bool use = row_key[r] > key_min && lo[i] <= hi[i];
+      const int c0 = first_chunk(lo[i], hi[i], ts);
+      // written unconditionally, kept by the count (branch-free for the usual 0, 1 or 2 chunks)
+      jobs[nj] = ChunkJob{r * ts + c0, r, static_cast<float>(x0 + c0), dys[i]};
+      jobs[nj + 1] = ChunkJob{r * ts + c0 + kLanes, r, static_cast<float>(x0 + c0 + kLanes), dys[i]};
+      int cnt = use ? 1 + (hi[i] >= c0 + kLanes) : 0;
+      if (use && hi[i] >= c0 + 2 * kLanes) {  // rows wider than 16 px (tiles of 24 px and more)
+        for (int c = c0 + 2 * kLanes; c <= hi[i]; c += kLanes)
+          jobs[nj + cnt++] = ChunkJob{r * ts + c, r, static_cast<float>(x0 + c), dys[i]};
+      }
+      nj += cnt;
+    }
+  }
+  if (nj & 1) {
+    jobs[nj] = ChunkJob{P, ts, jobs[nj - 1].x, jobs[nj - 1].dy};
+    ++nj;
+  }
+  return nj;
+}
+
+// Lane sums of eight vectors: out[i] = ((v_i0 + v_i1) + (v_i2 + v_i3)) + ((v_i4 + v_i5) + (v_i6 + v_i7)),
+// a fixed order (the AVX and the portable code give the same bits).
+inline vf8 lane_sums8(const vf8* v) {
+#if defined(__AVX__)
+  const __m256 h01 = _mm256_hadd_ps(reinterpret_cast<const __m256&>(v[0]), reinterpret_cast<const __m256&>(v[1]));
+  const __m256 h23 = _mm256_hadd_ps(reinterpret_cast<const __m256&>(v[2]), reinterpret_cast<const __m256&>(v[3]));
+  const __m256 h45 = _mm256_hadd_ps(reinterpret_cast<const __m256&>(v[4]), reinterpret_cast<const __m256&>(v[5]));
+  const __m256 h67 = _mm256_hadd_ps(reinterpret_cast<const __m256&>(v[6]), reinterpret_cast<const __m256&>(v[7]));
+  const __m256 lo = _mm256_hadd_ps(h01, h23);  // [0:(01+23) 1:.. 2:.. 3:.. | 0:(45+67) 1:.. 2:.. 3:..]
+  const __m256 hi = _mm256_hadd_ps(h45, h67);
+  const __m256 out = _mm256_add_ps(_mm256_permute2f128_ps(lo, hi, 0x20), _mm256_permute2f128_ps(lo, hi, 0x31));
+  return reinterpret_cast<const vf8&>(out);
+#else
+  vf8 out;
+  for (int i = 0; i < kLanes; ++i)
+    out[i] = ((v[i][0] + v[i][1]) + (v[i][2] + v[i][3])) + ((v[i][4] + v[i][5]) + (v[i][6] + v[i][7]));
+  return out;
+#endif
 }
 
 // Everything the projection computes for one Gaussian, kept so that the backward can reuse it.
@@ -325,6 +465,10 @@ struct ForwardTiles {
   const float *p2, *pc, *pe, *po, *pcol, *pdepth;
   float *oc, *od, *oa, *oT;
   int32_t* ol;
+  // vector path: each entry's chunk list, kept for the backward (see rasterize_forward)
+  int64_t* ccount;                            // [entries] chunks of each entry (0: none, pre-zeroed)
+  std::vector<std::vector<uint16_t>>* tbuf;   // per thread: the chunk offsets of its tiles, in order
+  int64_t* tile_src;                          // [tiles, 2]: thread and start in its tbuf
 };
 
 // TS > 0 fixes the tile size at compile time, so that the row loops have a constant trip count and
@@ -344,11 +488,23 @@ int64_t forward_tiles(const ForwardTiles& a) {
 #pragma omp parallel num_threads(num_threads) reduction(+ : n_contrib)
   {
     FlushDenormals ftz;
-    AlignedArray<float> T(P), D(P), live(P), acc(static_cast<size_t>(nc) * P), weight(ts);
-    AlignedArray<int32_t> last(P);
-    std::vector<int32_t> row_alive(ts);
-    const int chunks = ts / kLanes;  // 8-pixel chunks per row (vector path)
-    std::vector<int32_t> chunk_alive(static_cast<size_t>(chunks) * ts + 1);
+    // every per-pixel buffer holds the tile plus one dummy chunk (index P on, never written out) that
+    // pads an odd chunk list; its live = 0, so a dummy chunk changes nothing
+    const int PS = P + kLanes;
+    AlignedArray<float> T(PS), D(PS), live(PS), acc(static_cast<size_t>(nc) * PS), weight(ts);
+    AlignedArray<int32_t> last(PS);
+    std::fill(T.begin(), T.end(), 0.0f);
+    std::fill(D.begin(), D.end(), 0.0f);
+    std::fill(live.begin(), live.end(), 0.0f);
+    std::fill(last.begin(), last.end(), 0);
+    std::vector<int32_t> row_alive(ts + 1, 0);  // [ts]: the dummy chunk's row
+    // this thread's chunk buffer, moved out of the shared array while it grows (the vector headers of
+    // neighbouring threads share a cache line: pushing through them directly cost 0.7 ms at 20k)
+    const int tid = omp_get_thread_num();
+    std::vector<uint16_t> my_chunks;
+    my_chunks.swap((*a.tbuf)[tid]);
+    my_chunks.clear();
+    std::vector<ChunkJob> jobs(static_cast<size_t>(P / kLanes) + 4);
 #pragma omp for schedule(dynamic, 1)
     for (int tile = 0; tile < num_tiles; ++tile) {
       const int x0 = (tile % tiles_x) * ts, y0 = (tile / tiles_x) * ts;
@@ -356,8 +512,6 @@ int64_t forward_tiles(const ForwardTiles& a) {
       const int64_t s0 = toff[tile], count = toff[tile + 1] - s0;
       for (int r = 0; r < ts; ++r) {
         row_alive[r] = r < rows ? cols : 0;
-        for (int c = 0; c < chunks; ++c)
-          chunk_alive[r * chunks + c] = r < rows ? std::min(std::max(cols - c * kLanes, 0), kLanes) : 0;
         for (int k = 0; k < ts; ++k) {
           const int p = r * ts + k;
           T[p] = 1.0f;
@@ -367,20 +521,90 @@ int64_t forward_tiles(const ForwardTiles& a) {
         }
       }
       std::fill(acc.begin(), acc.end(), 0.0f);
+      a.tile_src[2 * tile] = tid;
+      a.tile_src[2 * tile + 1] = static_cast<int64_t>(my_chunks.size());
       int tile_alive = rows * cols;
       for (int64_t j = 0; j < count && tile_alive > 0; ++j) {
         const int32_t g = fg[s0 + j];
-        const float ext = pe[2 * g + 1], ext_x = pe[2 * g];
+        const float ext = pe[3 * g + 1], ext_x = pe[3 * g], kq = pe[3 * g + 2];
         if (ext < 0.0f) continue;
         const float mx = p2[2 * g], my = p2[2 * g + 1];
         const float ca = pc[3 * g], cb = pc[3 * g + 1], cc = pc[3 * g + 2];
         const float op = po[g], z = pdepth[g];
         const int r_lo = clamp_to_int(std::ceil(my - ext - kRowPad - 0.5f - y0), 0, rows);
         const int r_hi = clamp_to_int(std::floor(my + ext + kRowPad - 0.5f - y0), -1, rows - 1);
-        // 8-pixel chunks that can reach the Gaussian (the rest have alpha < 1/255)
-        const int c_lo = clamp_to_int(std::ceil(mx - ext_x - kRowPad - 0.5f - x0), 0, ts) / kLanes * kLanes;
+        // bounding columns that can reach the Gaussian (the rest have alpha < 1/255)
+        const int c_lo = clamp_to_int(std::ceil(mx - ext_x - kRowPad - 0.5f - x0), 0, ts);
         const int c_hi = clamp_to_int(std::floor(mx + ext_x + kRowPad - 0.5f - x0), -1, ts - 1);
+        const float mx_rel = (mx - 0.5f) - static_cast<float>(x0);
         const float* col = pcol + static_cast<int64_t>(g) * nc;
+        if constexpr (TS > 0 && TS % kLanes == 0) {
+          // this entry's 8-pixel chunks (each row's chord, see row_chord), then two chunks per step:
+          // they are disjoint, so all loads may precede the stores and the two exp chains can overlap
+          // (measured on a 2-core AVX2 machine: within noise of one chunk per step, not slower)
+          const int nj = collect_chunks(jobs.data(), r_lo, r_hi, row_alive.data(), 0, y0, my, mx_rel, ca, cb,
+                                        cc, kq, c_lo, c_hi, x0, ts, P);
+          // kept for the backward: it reaches no pixel outside these chunks (a pixel it reaches was
+          // still live here, so its row was listed)
+          a.ccount[s0 + j] = nj;
+          for (int q = 0; q < nj; ++q) my_chunks.push_back(static_cast<uint16_t>(jobs[q].off));
+          const int32_t jj = static_cast<int32_t>(j);
+          const vf8 zero = splat(0.0f);
+          for (int q = 0; q < nj; q += 2) {
+            const ChunkJob* cj = jobs.data() + q;
+            vf8 live_v[2];
+            vi8 alive[2];
+#pragma GCC unroll 2
+            for (int u = 0; u < 2; ++u) {
+              live_v[u] = vload(live.data() + cj[u].off);
+              alive[u] = live_v[u] != zero;
+            }
+            if (count_true(alive[0] | alive[1]) == 0) continue;  // every pixel here has stopped
+            vf8 w[2], t_new[2], d_new[2];
+            vi8 stop[2], inc[2], last_new[2];
+#pragma GCC unroll 2
+            for (int u = 0; u < 2; ++u) {
+              const int off = cj[u].off;
+              const float dy = cj[u].dy;
+              const float dy_term = cc * dy * dy;
+              const vf8 dx = ((kLaneIndex + cj[u].x) + 0.5f) - mx;
+              const vf8 power = -0.5f * (ca * dx * dx + dy_term) - cb * dx * dy;
+              const vf8 gauss = exp_nonpositive(vmin(vmax(power, splat(kPowerFloor)), zero));
+              const vf8 alpha = vmin(splat(kAlphaMax), op * gauss);
+              const vi8 valid = (power <= zero) & (alpha >= splat(kAlphaMin)) & alive[u];
+              const vf8 t_cur = vload(T.data() + off);
+              const vf8 t_next = t_cur * (1.0f - alpha);
+              stop[u] = valid & (t_next < splat(kTransMin));
+              inc[u] = valid & ~stop[u];
+              w[u] = inc[u] ? alpha * t_cur : zero;
+              d_new[u] = vload(D.data() + off) + w[u] * z;
+              t_new[u] = inc[u] ? t_next : t_cur;
+              last_new[u] = stop[u] ? splat_i(jj) : vload_i(last.data() + off);
+            }
+#pragma GCC unroll 2
+            for (int u = 0; u < 2; ++u) {
+              const int off = cj[u].off;
+              vstore(D.data() + off, d_new[u]);
+              vstore(T.data() + off, t_new[u]);
+              vstore(live.data() + off, stop[u] ? zero : live_v[u]);
+              vstore_i(last.data() + off, last_new[u]);
+            }
+            for (int ch = 0; ch < nc; ++ch) {
+              float* Ac = acc.data() + static_cast<size_t>(ch) * PS;
+              const float cv = col[ch];
+#pragma GCC unroll 2
+              for (int u = 0; u < 2; ++u) vstore(Ac + cj[u].off, vload(Ac + cj[u].off) + w[u] * cv);
+            }
+#pragma GCC unroll 2
+            for (int u = 0; u < 2; ++u) {
+              const int nstop = count_true(stop[u]);
+              row_alive[cj[u].row] -= nstop;
+              tile_alive -= nstop;
+              n_contrib += count_true(inc[u]);
+            }
+          }
+          continue;
+        }
         for (int r = r_lo; r <= r_hi; ++r) {
           if (row_alive[r] == 0) continue;
           const float dy = (static_cast<float>(y0 + r) + 0.5f) - my;
@@ -391,41 +615,7 @@ int64_t forward_tiles(const ForwardTiles& a) {
           float* wr = row<TS>(weight.data());
           const int32_t jj = static_cast<int32_t>(j);
           int nstop = 0, ninc = 0;
-          if constexpr (TS > 0 && TS % kLanes == 0) {
-            const vf8 zero = splat(0.0f);
-            const float dy_term = cc * dy * dy;
-            for (int c0 = c_lo; c0 <= c_hi; c0 += kLanes) {
-              if (chunk_alive[r * chunks + c0 / kLanes] == 0) {  // every pixel here has stopped
-                vstore(wr + c0, zero);
-                continue;
-              }
-              const vf8 dx = ((kLaneIndex + static_cast<float>(x0 + c0)) + 0.5f) - mx;
-              const vf8 power = -0.5f * (ca * dx * dx + dy_term) - cb * dx * dy;
-              const vf8 gauss = exp_nonpositive(vmin(vmax(power, splat(kPowerFloor)), zero));
-              const vf8 alpha = vmin(splat(kAlphaMax), op * gauss);
-              const vf8 live_v = vload(Lr + c0);
-              const vi8 valid = (power <= zero) & (alpha >= splat(kAlphaMin)) & (live_v != zero);
-              const vf8 t_cur = vload(Tr + c0);
-              const vf8 t_next = t_cur * (1.0f - alpha);
-              const vi8 stop = valid & (t_next < splat(kTransMin));
-              const vi8 inc = valid & ~stop;
-              const vf8 w = inc ? alpha * t_cur : zero;
-              vstore(Dr + c0, vload(Dr + c0) + w * z);
-              vstore(Tr + c0, inc ? t_next : t_cur);
-              vstore(Lr + c0, stop ? zero : live_v);
-              vstore_i(lastr + c0, stop ? splat_i(jj) : vload_i(lastr + c0));
-              vstore(wr + c0, w);
-              nstop += count_true(stop);
-              ninc += count_true(inc);
-            }
-            if (nstop > 0) {  // rare: recount the live pixels of this row's chunks
-              for (int c0 = c_lo; c0 <= c_hi; c0 += kLanes) {
-                int alive = 0;
-                for (int k = 0; k < kLanes; ++k) alive += Lr[c0 + k] != 0.0f ? 1 : 0;
-                chunk_alive[r * chunks + c0 / kLanes] = alive;
-              }
-            }
-          } else {
+          {
             // generic tile size: the same maths, one pixel at a time
           #pragma omp simd reduction(+ : nstop, ninc)
             for (int k = 0; k < ts; ++k) {
@@ -446,14 +636,10 @@ int64_t forward_tiles(const ForwardTiles& a) {
               nstop += stop ? 1 : 0;
               ninc += inc ? 1 : 0;
             }
-          }
-          if (ninc > 0) {
-            for (int ch = 0; ch < nc; ++ch) {
-              float* Ar = row<TS>(acc.data() + static_cast<size_t>(ch) * P + r * ts);
-              const float cv = col[ch];
-              if constexpr (TS > 0 && TS % kLanes == 0) {
-                for (int c0 = c_lo; c0 <= c_hi; c0 += kLanes) vstore(Ar + c0, vload(Ar + c0) + vload(wr + c0) * cv);
-              } else {
+            if (ninc > 0) {
+              for (int ch = 0; ch < nc; ++ch) {
+                float* Ar = row<TS>(acc.data() + static_cast<size_t>(ch) * PS + r * ts);
+                const float cv = col[ch];
 #pragma omp simd
                 for (int k = 0; k < ts; ++k) Ar[k] += wr[k] * cv;
               }
@@ -472,10 +658,11 @@ int64_t forward_tiles(const ForwardTiles& a) {
           oa[pix] = 1.0f - T[p];
           oT[pix] = T[p];
           ol[pix] = last[p];
-          for (int ch = 0; ch < nc; ++ch) oc[pix * nc + ch] = acc[static_cast<size_t>(ch) * P + p];
+          for (int ch = 0; ch < nc; ++ch) oc[pix * nc + ch] = acc[static_cast<size_t>(ch) * PS + p];
         }
       }
     }
+    (*a.tbuf)[tid].swap(my_chunks);
   }
   return n_contrib;
 }
@@ -488,6 +675,8 @@ struct BackwardTiles {
   const int32_t *fg, *fs, *pl;
   const float *p2, *pc, *pdepth, *pe, *po, *pcol, *pT, *gc, *gd, *ga;
   float* ps;
+  const int64_t* cstart;  // vector path: entry e's chunks are clist[cstart[e] .. cstart[e + 1])
+  const int16_t* clist;
 };
 
 template <int TS>
@@ -504,12 +693,16 @@ void backward_tiles(const BackwardTiles& a) {
 #pragma omp parallel num_threads(num_threads)
   {
     FlushDenormals ftz;
-    AlignedArray<float> T(P), Tfin(P), Sd(P), gD(P), gA(P);
-    AlignedArray<float> Sc(static_cast<size_t>(nc) * P), gC(static_cast<size_t>(nc) * P);
-    AlignedArray<int32_t> last(P);
-    std::vector<int32_t> row_last(ts);
-    const int chunks = ts / kLanes;
-    std::vector<int32_t> chunk_last(static_cast<size_t>(chunks) * ts + 1);
+    // the tile plus one dummy chunk from index P on (see forward_tiles), all zero there: last = 0 makes
+    // a dummy chunk change nothing
+    const int PS = P + kLanes;
+    AlignedArray<float> T(PS), Tfin(PS), Sd(PS), gD(PS), gA(PS);
+    AlignedArray<float> Sc(static_cast<size_t>(nc) * PS), gC(static_cast<size_t>(nc) * PS);
+    AlignedArray<int32_t> last(PS);
+    for (AlignedArray<float>* buf : {&T, &Tfin, &Sd, &gD, &gA, &Sc, &gC}) std::fill(buf->begin(), buf->end(), 0.0f);
+    std::fill(last.begin(), last.end(), 0);
+    std::vector<int32_t> row_last(ts + 1, 0);
+    std::vector<ChunkJob> jobs(static_cast<size_t>(P / kLanes) + 4);
     AlignedArray<float> b_valid_(ts), b_Ti_(ts), b_w_(ts), b_inv_(ts), b_dalpha_(ts), b_alpha_(ts), b_gauss_(ts);
     float* b_valid = row<TS>(b_valid_.data());
     float* b_Ti = row<TS>(b_Ti_.data());
@@ -539,17 +732,12 @@ void backward_tiles(const BackwardTiles& a) {
           gA[p] = inside ? ga[pix] : 0.0f;
           last[p] = inside ? pl[pix] : 0;
           for (int ch = 0; ch < nc; ++ch) {
-            Sc[static_cast<size_t>(ch) * P + p] = 0.0f;
-            gC[static_cast<size_t>(ch) * P + p] = inside ? gc[pix * nc + ch] : 0.0f;
+            Sc[static_cast<size_t>(ch) * PS + p] = 0.0f;
+            gC[static_cast<size_t>(ch) * PS + p] = inside ? gc[pix * nc + ch] : 0.0f;
           }
           row_last[r] = std::max(row_last[r], last[p]);
         }
         max_last = std::max(max_last, row_last[r]);
-        for (int c = 0; c < chunks; ++c) {
-          int32_t m = 0;
-          for (int k = c * kLanes; k < (c + 1) * kLanes; ++k) m = std::max(m, last[r * ts + k]);
-          chunk_last[r * chunks + c] = m;
-        }
       }
       // entries no pixel reached get zero gradient
       for (int64_t j = max_last; j < count; ++j)
@@ -563,7 +751,7 @@ void backward_tiles(const BackwardTiles& a) {
         vf8 acc_mx = splat(0.0f), acc_my = acc_mx, acc_ca = acc_mx, acc_cb = acc_mx, acc_cc = acc_mx;
         vf8 acc_op = acc_mx, acc_z = acc_mx;
         std::fill(acc_col.begin(), acc_col.end(), acc_mx);
-        const float ext = pe[2 * g + 1], ext_x = pe[2 * g];
+        const float ext = pe[3 * g + 1], ext_x = pe[3 * g], kq = pe[3 * g + 2];
         if (ext >= 0.0f) {
           const float mx = p2[2 * g], my = p2[2 * g + 1];
           const float ca = pc[3 * g], cb = pc[3 * g + 1], cc = pc[3 * g + 2];
@@ -571,138 +759,188 @@ void backward_tiles(const BackwardTiles& a) {
           const float* col = pcol + static_cast<int64_t>(g) * nc;
           const int r_lo = clamp_to_int(std::ceil(my - ext - kRowPad - 0.5f - y0), 0, rows);
           const int r_hi = clamp_to_int(std::floor(my + ext + kRowPad - 0.5f - y0), -1, rows - 1);
-          // 8-pixel chunks that can reach the Gaussian (the rest have alpha < 1/255)
-          const int c_lo = clamp_to_int(std::ceil(mx - ext_x - kRowPad - 0.5f - x0), 0, ts) / kLanes * kLanes;
+          // bounding columns that can reach the Gaussian (the rest have alpha < 1/255)
+          const int c_lo = clamp_to_int(std::ceil(mx - ext_x - kRowPad - 0.5f - x0), 0, ts);
           const int c_hi = clamp_to_int(std::floor(mx + ext_x + kRowPad - 0.5f - x0), -1, ts - 1);
+          const float mx_rel = (mx - 0.5f) - static_cast<float>(x0);
           const int32_t jj = static_cast<int32_t>(j);
-          for (int r = r_lo; r <= r_hi; ++r) {
-            if (row_last[r] <= jj) continue;
-            const float dy = (static_cast<float>(y0 + r) + 0.5f) - my;
-            float* Tr = row<TS>(T.data() + r * ts);
-            const float* Tfr = row<TS>(Tfin.data() + r * ts);
-            float* Sdr = row<TS>(Sd.data() + r * ts);
-            const float* gDr = row<TS>(gD.data() + r * ts);
-            const float* gAr = row<TS>(gA.data() + r * ts);
-            const int32_t* lastr = row<TS>(last.data() + r * ts);
-            if constexpr (TS > 0 && TS % kLanes == 0) {
-              // one fused pass per 8 pixels: T before this Gaussian, dL/dalpha (alpha, depth and
-              // colour parts), suffix sums, then alpha -> opacity and power -> mean2d / conic
-              const vf8 zero = splat(0.0f);
-              const float dy_term = cc * dy * dy;
-              for (int c0 = c_lo; c0 <= c_hi; c0 += kLanes) {
-                if (chunk_last[r * chunks + c0 / kLanes] <= jj) continue;  // no pixel here reached this entry
-                const vf8 dx = ((kLaneIndex + static_cast<float>(x0 + c0)) + 0.5f) - mx;
-                const vf8 power = -0.5f * (ca * dx * dx + dy_term) - cb * dx * dy;
-                const vf8 gauss = exp_nonpositive(vmin(vmax(power, splat(kPowerFloor)), zero));
-                const vf8 alpha = vmin(splat(kAlphaMax), op * gauss);
-                const vi8 valid = (splat_i(jj) < vload_i(lastr + c0)) & (power <= zero) & (alpha >= splat(kAlphaMin));
-                const vf8 inv = 1.0f / (1.0f - alpha);
-                const vf8 t_cur = vload(Tr + c0);
-                const vf8 t_i = t_cur * inv;
-                const vf8 w = alpha * t_i;
-                const vf8 gd_v = vload(gDr + c0), sd_v = vload(Sdr + c0);
-                vf8 dalpha = vload(gAr + c0) * vload(Tfr + c0) * inv + gd_v * (t_i * z - sd_v * inv);
-                const vf8 w_valid = valid ? w : zero;
-                acc_z += w_valid * gd_v;
-                vstore(Sdr + c0, sd_v + w_valid * z);
-                vstore(Tr + c0, valid ? t_i : t_cur);
-                for (int ch = 0; ch < nc; ++ch) {
-                  const float cv = col[ch];
-                  const size_t off = static_cast<size_t>(ch) * P + r * ts + c0;
-                  const vf8 gc_v = vload(gC.data() + off), sc_v = vload(Sc.data() + off);
-                  dalpha += gc_v * (t_i * cv - sc_v * inv);
-                  acc_col[ch] += w_valid * gc_v;
-                  vstore(Sc.data() + off, sc_v + w_valid * cv);
-                }
-                const vi8 live_grad = valid & (op * gauss <= splat(kAlphaMax));
-                const vf8 da = live_grad ? dalpha : zero;
-                const vf8 dpower = da * alpha;
-                acc_op += da * gauss;
-                acc_mx += dpower * (ca * dx + cb * dy);
-                acc_my += dpower * (cc * dy + cb * dx);
-                acc_ca += -0.5f * dpower * dx * dx;
-                acc_cc += -0.5f * dpower * dy * dy;
-                acc_cb += -dpower * dx * dy;
+          if constexpr (TS > 0 && TS % kLanes == 0) {
+            // this entry's 8-pixel chunks, two per step (see forward_tiles); per chunk one fused pass:
+            // T before this Gaussian, dL/dalpha (alpha, depth and colour parts), suffix sums, then
+            // alpha -> opacity and power -> mean2d / conic, into lane accumulators in chunk order
+            // the forward's chunk list of this entry (offsets in the tile; P: the dummy chunk, row ts)
+            const int64_t c_begin = a.cstart[s0 + j];
+            const int nj = static_cast<int>(a.cstart[s0 + j + 1] - c_begin);
+            for (int q = 0; q < nj; ++q) {
+              const int off = static_cast<uint16_t>(a.clist[c_begin + q]);
+              const int r = off / ts, c0 = off - r * ts;
+              jobs[q] = ChunkJob{off, r, static_cast<float>(x0 + c0), (static_cast<float>(y0 + r) + 0.5f) - my};
+            }
+            if (nj == 0) {  // the entry's rect touches the tile, its alpha >= 1/255 ellipse does not
+              std::fill(slot, slot + slot_size, 0.0f);
+              continue;
+            }
+            const vf8 zero = splat(0.0f);
+            for (int q = 0; q < nj; q += 2) {
+              const ChunkJob* cj = jobs.data() + q;
+              vi8 reached[2];
+#pragma GCC unroll 2
+              for (int u = 0; u < 2; ++u) reached[u] = splat_i(jj) < vload_i(last.data() + cj[u].off);
+              if (count_true(reached[0] | reached[1]) == 0) continue;  // no pixel here reached this entry
+              vf8 dx[2], alpha[2], gauss[2], inv[2], t_i[2], w_valid[2], dalpha[2], sd_new[2], t_new[2];
+              vi8 valid[2];
+#pragma GCC unroll 2
+              for (int u = 0; u < 2; ++u) {
+                const int off = cj[u].off;
+                const float dy = cj[u].dy;
+                const float dy_term = cc * dy * dy;
+                dx[u] = ((kLaneIndex + cj[u].x) + 0.5f) - mx;
+                const vf8 power = -0.5f * (ca * dx[u] * dx[u] + dy_term) - cb * dx[u] * dy;
+                gauss[u] = exp_nonpositive(vmin(vmax(power, splat(kPowerFloor)), zero));
+                alpha[u] = vmin(splat(kAlphaMax), op * gauss[u]);
+                valid[u] = reached[u] & (power <= zero) & (alpha[u] >= splat(kAlphaMin));
+                inv[u] = 1.0f / (1.0f - alpha[u]);
+                const vf8 t_cur = vload(T.data() + off);
+                t_i[u] = t_cur * inv[u];
+                const vf8 w = alpha[u] * t_i[u];
+                const vf8 gd_v = vload(gD.data() + off), sd_v = vload(Sd.data() + off);
+                dalpha[u] = vload(gA.data() + off) * vload(Tfin.data() + off) * inv[u] +
+                            gd_v * (t_i[u] * z - sd_v * inv[u]);
+                w_valid[u] = valid[u] ? w : zero;
+                acc_z += w_valid[u] * gd_v;
+                sd_new[u] = sd_v + w_valid[u] * z;
+                t_new[u] = valid[u] ? t_i[u] : t_cur;
               }
-            } else {
-              int nvalid = 0;
-              // pass 1 (vectorised): the same alpha as the forward, T before this Gaussian, the
-              // depth/alpha part of dL/dalpha, depth suffix sums
-#pragma omp simd reduction(+ : nvalid, d_z)
-              for (int k = 0; k < ts; ++k) {
-                const float dx = (static_cast<float>(x0 + k) + 0.5f) - mx;
-                const float power = -0.5f * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
-                const float gauss = exp_nonpositive(std::min(std::max(power, kPowerFloor), 0.0f));
-                const float alpha = std::min(kAlphaMax, op * gauss);
-                const bool valid = (jj < lastr[k]) & (power <= 0.0f) & (alpha >= kAlphaMin);
-                const float inv = 1.0f / (1.0f - alpha);
-                const float t_i = Tr[k] * inv;
-                const float w = alpha * t_i;
-                const float dalpha = gAr[k] * Tfr[k] * inv + gDr[k] * (t_i * z - Sdr[k] * inv);
-                d_z += valid ? w * gDr[k] : 0.0f;
-                Sdr[k] += valid ? w * z : 0.0f;
-                Tr[k] = valid ? t_i : Tr[k];
-                b_valid[k] = valid ? 1.0f : 0.0f;
-                b_Ti[k] = t_i;
-                b_w[k] = w;
-                b_inv[k] = inv;
-                b_dalpha[k] = dalpha;
-                b_alpha[k] = alpha;
-                b_gauss[k] = gauss;
-                nvalid += valid ? 1 : 0;
+#pragma GCC unroll 2
+              for (int u = 0; u < 2; ++u) {
+                vstore(Sd.data() + cj[u].off, sd_new[u]);
+                vstore(T.data() + cj[u].off, t_new[u]);
               }
-              if (nvalid == 0) continue;
-              // pass 2 (vectorised per channel): colour part of dL/dalpha, dL/dc, colour suffix sums
               for (int ch = 0; ch < nc; ++ch) {
                 const float cv = col[ch];
-                const float* gCr = row<TS>(gC.data() + static_cast<size_t>(ch) * P + r * ts);
-                float* Scr = row<TS>(Sc.data() + static_cast<size_t>(ch) * P + r * ts);
-                float dc = 0.0f;
-#pragma omp simd reduction(+ : dc)
-                for (int k = 0; k < ts; ++k) {
-                  const bool valid = b_valid[k] != 0.0f;
-                  b_dalpha[k] += gCr[k] * (b_Ti[k] * cv - Scr[k] * b_inv[k]);
-                  const float w = valid ? b_w[k] : 0.0f;
-                  dc += w * gCr[k];
-                  Scr[k] += w * cv;
+                const float* Gc = gC.data() + static_cast<size_t>(ch) * PS;
+                float* Scp = Sc.data() + static_cast<size_t>(ch) * PS;
+                vf8 gc_v[2], sc_v[2];
+#pragma GCC unroll 2
+                for (int u = 0; u < 2; ++u) {
+                  gc_v[u] = vload(Gc + cj[u].off);
+                  sc_v[u] = vload(Scp + cj[u].off);
                 }
-                dcol[ch] += dc;
+#pragma GCC unroll 2
+                for (int u = 0; u < 2; ++u) {
+                  dalpha[u] += gc_v[u] * (t_i[u] * cv - sc_v[u] * inv[u]);
+                  acc_col[ch] += w_valid[u] * gc_v[u];
+                  vstore(Scp + cj[u].off, sc_v[u] + w_valid[u] * cv);
+                }
               }
-              // pass 3 (vectorised): alpha -> opacity, power -> mean2d, conic
+#pragma GCC unroll 2
+              for (int u = 0; u < 2; ++u) {
+                const float dy = cj[u].dy;
+                const vi8 live_grad = valid[u] & (op * gauss[u] <= splat(kAlphaMax));
+                const vf8 da = live_grad ? dalpha[u] : zero;
+                const vf8 dpower = da * alpha[u];
+                acc_op += da * gauss[u];
+                acc_mx += dpower * (ca * dx[u] + cb * dy);
+                acc_my += dpower * (cc * dy + cb * dx[u]);
+                acc_ca += -0.5f * dpower * dx[u] * dx[u];
+                acc_cc += -0.5f * dpower * dy * dy;
+                acc_cb += -dpower * dx[u] * dy;
+              }
+            }
+          } else {
+            for (int r = r_lo; r <= r_hi; ++r) {
+              if (row_last[r] <= jj) continue;
+              const float dy = (static_cast<float>(y0 + r) + 0.5f) - my;
+              float* Tr = row<TS>(T.data() + r * ts);
+              const float* Tfr = row<TS>(Tfin.data() + r * ts);
+              float* Sdr = row<TS>(Sd.data() + r * ts);
+              const float* gDr = row<TS>(gD.data() + r * ts);
+              const float* gAr = row<TS>(gA.data() + r * ts);
+              const int32_t* lastr = row<TS>(last.data() + r * ts);
+              {
+                int nvalid = 0;
+                // pass 1 (vectorised): the same alpha as the forward, T before this Gaussian, the
+                // depth/alpha part of dL/dalpha, depth suffix sums
+#pragma omp simd reduction(+ : nvalid, d_z)
+                for (int k = 0; k < ts; ++k) {
+                  const float dx = (static_cast<float>(x0 + k) + 0.5f) - mx;
+                  const float power = -0.5f * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
+                  const float gauss = exp_nonpositive(std::min(std::max(power, kPowerFloor), 0.0f));
+                  const float alpha = std::min(kAlphaMax, op * gauss);
+                  const bool valid = (jj < lastr[k]) & (power <= 0.0f) & (alpha >= kAlphaMin);
+                  const float inv = 1.0f / (1.0f - alpha);
+                  const float t_i = Tr[k] * inv;
+                  const float w = alpha * t_i;
+                  const float dalpha = gAr[k] * Tfr[k] * inv + gDr[k] * (t_i * z - Sdr[k] * inv);
+                  d_z += valid ? w * gDr[k] : 0.0f;
+                  Sdr[k] += valid ? w * z : 0.0f;
+                  Tr[k] = valid ? t_i : Tr[k];
+                  b_valid[k] = valid ? 1.0f : 0.0f;
+                  b_Ti[k] = t_i;
+                  b_w[k] = w;
+                  b_inv[k] = inv;
+                  b_dalpha[k] = dalpha;
+                  b_alpha[k] = alpha;
+                  b_gauss[k] = gauss;
+                  nvalid += valid ? 1 : 0;
+                }
+                if (nvalid == 0) continue;
+                // pass 2 (vectorised per channel): colour part of dL/dalpha, dL/dc, colour suffix sums
+                for (int ch = 0; ch < nc; ++ch) {
+                  const float cv = col[ch];
+                  const float* gCr = row<TS>(gC.data() + static_cast<size_t>(ch) * PS + r * ts);
+                  float* Scr = row<TS>(Sc.data() + static_cast<size_t>(ch) * PS + r * ts);
+                  float dc = 0.0f;
+#pragma omp simd reduction(+ : dc)
+                  for (int k = 0; k < ts; ++k) {
+                    const bool valid = b_valid[k] != 0.0f;
+                    b_dalpha[k] += gCr[k] * (b_Ti[k] * cv - Scr[k] * b_inv[k]);
+                    const float w = valid ? b_w[k] : 0.0f;
+                    dc += w * gCr[k];
+                    Scr[k] += w * cv;
+                  }
+                  dcol[ch] += dc;
+                }
+                // pass 3 (vectorised): alpha -> opacity, power -> mean2d, conic
 #pragma omp simd reduction(+ : d_mx, d_my, d_ca, d_cb, d_cc, d_op)
-              for (int k = 0; k < ts; ++k) {
-                const float dx = (static_cast<float>(x0 + k) + 0.5f) - mx;
-                const bool live_grad = (b_valid[k] != 0.0f) & (op * b_gauss[k] <= kAlphaMax);
-                const float dalpha = live_grad ? b_dalpha[k] : 0.0f;
-                const float dpower = dalpha * b_alpha[k];
-                d_op += dalpha * b_gauss[k];
-                d_mx += dpower * (ca * dx + cb * dy);
-                d_my += dpower * (cc * dy + cb * dx);
-                d_ca += -0.5f * dpower * dx * dx;
-                d_cc += -0.5f * dpower * dy * dy;
-                d_cb += -dpower * dx * dy;
+                for (int k = 0; k < ts; ++k) {
+                  const float dx = (static_cast<float>(x0 + k) + 0.5f) - mx;
+                  const bool live_grad = (b_valid[k] != 0.0f) & (op * b_gauss[k] <= kAlphaMax);
+                  const float dalpha = live_grad ? b_dalpha[k] : 0.0f;
+                  const float dpower = dalpha * b_alpha[k];
+                  d_op += dalpha * b_gauss[k];
+                  d_mx += dpower * (ca * dx + cb * dy);
+                  d_my += dpower * (cc * dy + cb * dx);
+                  d_ca += -0.5f * dpower * dx * dx;
+                  d_cc += -0.5f * dpower * dy * dy;
+                  d_cb += -dpower * dx * dy;
+                }
               }
             }
           }
         }
         if constexpr (TS > 0 && TS % kLanes == 0) {
-          d_mx += hsum(acc_mx);
-          d_my += hsum(acc_my);
-          d_ca += hsum(acc_ca);
-          d_cb += hsum(acc_cb);
-          d_cc += hsum(acc_cc);
-          d_op += hsum(acc_op);
-          d_z += hsum(acc_z);
-          for (int ch = 0; ch < nc; ++ch) dcol[ch] += hsum(acc_col[ch]);
+          // all lane sums of this entry at once, eight accumulators per transposing reduction
+          vf8 group[kLanes] = {acc_mx, acc_my, acc_ca, acc_cb, acc_cc, acc_op, acc_z,
+                               nc > 0 ? acc_col[0] : splat(0.0f)};
+          const vf8 first = lane_sums8(group);
+          std::memcpy(slot, &first, sizeof(first));
+          for (int ch0 = 1; ch0 < nc; ch0 += kLanes) {
+            const int n_here = std::min(kLanes, nc - ch0);
+            for (int q = 0; q < kLanes; ++q) group[q] = q < n_here ? acc_col[ch0 + q] : splat(0.0f);
+            const vf8 sums = lane_sums8(group);
+            std::memcpy(slot + kSlotBase + ch0, &sums, sizeof(float) * n_here);
+          }
+        } else {
+          slot[0] = d_mx;
+          slot[1] = d_my;
+          slot[2] = d_ca;
+          slot[3] = d_cb;
+          slot[4] = d_cc;
+          slot[5] = d_op;
+          slot[6] = d_z;
+          for (int ch = 0; ch < nc; ++ch) slot[kSlotBase + ch] = dcol[ch];
         }
-        slot[0] = d_mx;
-        slot[1] = d_my;
-        slot[2] = d_ca;
-        slot[3] = d_cb;
-        slot[4] = d_cc;
-        slot[5] = d_op;
-        slot[6] = d_z;
-        for (int ch = 0; ch < nc; ++ch) slot[kSlotBase + ch] = dcol[ch];
       }
     }
   }
@@ -732,7 +970,8 @@ std::vector<torch::Tensor> project(torch::Tensor means, torch::Tensor quats, tor
   auto depths = torch::empty({n}, f32);
   auto radii = torch::zeros({n}, f32.dtype(torch::kInt));
   auto rects = torch::zeros({n, 4}, f32.dtype(torch::kInt));
-  auto row_extent = torch::full({n, 2}, -1.0f, f32);  // (x, y) half-extents of the alpha >= 1/255 region
+  // (x, y) half-extents of the alpha >= 1/255 region and that ellipse's bound kq (row_chord); -1: none
+  auto row_extent = torch::full({n, 3}, -1.0f, f32);
   const float* pm = means.data_ptr<float>();
   const float* pq = quats.data_ptr<float>();
   const float* ps = scales.data_ptr<float>();
@@ -772,8 +1011,9 @@ std::vector<torch::Tensor> project(torch::Tensor means, torch::Tensor quats, tor
     // bounds |dy| by sqrt(2 ln(255 opacity) cov_yy) and |dx| by sqrt(2 ln(255 opacity) cov_xx).
     const float k = 2.0f * std::log(255.0f * po[i]);
     if (k > 0.0f) {
-      pe[2 * i] = std::sqrt(k * s.a);
-      pe[2 * i + 1] = std::sqrt(k * s.c);
+      pe[3 * i] = std::sqrt(k * s.a);
+      pe[3 * i + 1] = std::sqrt(k * s.c);
+      pe[3 * i + 2] = k + kChordSlack * (k + 1.0f);
     }
   }
   return {means2d, conics, depths, radii, rects, row_extent};
@@ -875,8 +1115,19 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   float* oa = out_alpha.data_ptr<float>();
   float* oT = final_T.data_ptr<float>();
   int32_t* ol = last_entry.data_ptr<int32_t>();
+  // the per-thread chunk buffers live on between calls, so that their capacity is reused (measured: no
+  // clear difference to fresh ones at 20k); calls hold the GIL, the mutex guards callers that do not
+  static std::mutex tbuf_mutex;
+  static std::vector<std::vector<uint16_t>> tbuf;
+  std::lock_guard<std::mutex> tbuf_lock(tbuf_mutex);
+  if (tbuf.size() < static_cast<size_t>(std::max<int64_t>(num_threads, 1)))
+    tbuf.resize(static_cast<size_t>(std::max<int64_t>(num_threads, 1)));
+  auto chunk_start = torch::zeros({m + 1}, i64);  // counts at [e + 1] first, then their prefix sums
+  int64_t* cs = chunk_start.data_ptr<int64_t>();
+  std::vector<int64_t> tile_src(2 * static_cast<size_t>(num_tiles), 0);
   const ForwardTiles fwd_args{W, H, ts, tiles_x, num_tiles, nc, num_threads, toff, fg,
-                              p2, pc, pe, po, pcol, pdepth, oc, od, oa, oT, ol};
+                              p2, pc, pe, po, pcol, pdepth, oc, od, oa, oT, ol,
+                              cs + 1, &tbuf, tile_src.data()};
   switch (ts) {
     case 8: n_contrib = forward_tiles<8>(fwd_args); break;
     case 16: n_contrib = forward_tiles<16>(fwd_args); break;
@@ -884,8 +1135,18 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
     default: n_contrib = forward_tiles<0>(fwd_args); break;
   }
   auto contrib = torch::full({1}, n_contrib, i64);
+  // the entries' chunk lists (vector path; empty otherwise), concatenated in entry order, for the backward
+  for (int64_t e = 0; e < m; ++e) cs[e + 1] += cs[e];
+  auto chunk_list = torch::empty({cs[m]}, torch::TensorOptions().dtype(torch::kInt16));
+  int16_t* cl = chunk_list.data_ptr<int16_t>();
+#pragma omp parallel for schedule(static) num_threads(num_threads) if (m >= kMinParallelItems)
+  for (int tile = 0; tile < num_tiles; ++tile) {
+    const int64_t begin = cs[toff[tile]], len = cs[toff[tile + 1]] - begin;
+    if (len > 0)
+      std::memcpy(cl + begin, tbuf[tile_src[2 * tile]].data() + tile_src[2 * tile + 1], sizeof(int16_t) * len);
+  }
   return {out_color, out_depth, out_alpha, final_T, last_entry, tile_offsets, flat_gid,
-          flat_src,  depth_order, gauss_offsets, contrib};
+          flat_src,  depth_order, gauss_offsets, contrib, chunk_start, chunk_list};
 }
 
 // ---------------------------------------------------------------------------------------------------
@@ -898,7 +1159,8 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
                                               torch::Tensor flat_gid, torch::Tensor flat_src,
                                               torch::Tensor depth_order, torch::Tensor gauss_offsets,
                                               torch::Tensor grad_color, torch::Tensor grad_depth,
-                                              torch::Tensor grad_alpha, int64_t tile_size, int64_t num_threads) {
+                                              torch::Tensor grad_alpha, torch::Tensor chunk_start,
+                                              torch::Tensor chunk_list, int64_t tile_size, int64_t num_threads) {
   check_cpu_float(grad_color, "grad_color");
   check_cpu_float(grad_depth, "grad_depth");
   check_cpu_float(grad_alpha, "grad_alpha");
@@ -929,8 +1191,12 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   const float* gd = grad_depth.data_ptr<float>();
   const float* ga = grad_alpha.data_ptr<float>();
 
+  TORCH_CHECK(chunk_start.numel() == m + 1 && chunk_start.scalar_type() == torch::kLong &&
+                  chunk_list.scalar_type() == torch::kShort,
+              "chunk_start / chunk_list must be rasterize_forward's");
   const BackwardTiles bwd_args{W, H, ts, tiles_x, num_tiles, nc, slot_size, num_threads, toff, fg, fs, pl,
-                               p2, pc, pdepth, pe, po, pcol, pT, gc, gd, ga, ps};
+                               p2, pc, pdepth, pe, po, pcol, pT, gc, gd, ga, ps,
+                               chunk_start.data_ptr<int64_t>(), chunk_list.data_ptr<int16_t>()};
   switch (ts) {
     case 8: backward_tiles<8>(bwd_args); break;
     case 16: backward_tiles<16>(bwd_args); break;
@@ -952,10 +1218,13 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   float* dop = d_opacities.data_ptr<float>();
   float* ddp = d_depths.data_ptr<float>();
   float* dcl = d_colors.data_ptr<float>();
-#pragma omp parallel for schedule(static) num_threads(num_threads) if (nv >= kMinParallelItems)
+#pragma omp parallel num_threads(num_threads) if (nv >= kMinParallelItems)
+  {
+  std::vector<float> sum(slot_size);
+#pragma omp for schedule(static)
   for (int64_t r = 0; r < nv; ++r) {
     const int64_t g = ord[r];
-    std::vector<float> sum(slot_size, 0.0f);
+    std::fill(sum.begin(), sum.end(), 0.0f);
     for (int64_t e = goff[r]; e < goff[r + 1]; ++e) {
       const float* slot = ps + e * slot_size;
       for (int q = 0; q < slot_size; ++q) sum[q] += slot[q];
@@ -968,6 +1237,7 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
     dop[g] = sum[5];
     ddp[g] = sum[6];
     for (int ch = 0; ch < nc; ++ch) dcl[g * nc + ch] = sum[kSlotBase + ch];
+  }
   }
   return {d_means2d, d_conics, d_opacities, d_depths, d_colors};
 }
