@@ -212,6 +212,7 @@ class _Session:
 
 def run(cfg: TrainConfig) -> Path:
     cfg = resolve(cfg)
+    device = training_device(cfg.backend)  # before anything is written: a bad --backend leaves no trace
     work = Path(cfg.work)
     calib, seed_dir = work / "calibrate", work / "seed"
     require_done(calib, "calibrate")
@@ -267,9 +268,9 @@ def run(cfg: TrainConfig) -> Path:
 
     dataset = load_dataset(calib, downscale=cfg.downscale)
     train_idx, test_idx = dataset.split("train"), dataset.split("test")
-    images = [torch.from_numpy(np.ascontiguousarray(im)) for im in dataset.images]
-    cameras = [camera_from_view(v) for v in dataset.views]
-    model = MODELS[cfg.model](read_gaussian_ply(init_ply), dataset, cfg)
+    images = [torch.from_numpy(np.ascontiguousarray(im)).to(device) for im in dataset.images]
+    cameras = [camera_from_view(v, device) for v in dataset.views]
+    model = MODELS[cfg.model](read_gaussian_ply(init_ply), dataset, cfg).to(device)
     session = _new_session(cfg, model, dataset, train_idx)
 
     start_step = 0
@@ -280,7 +281,7 @@ def run(cfg: TrainConfig) -> Path:
     else:
         (run_dir / METRICS).unlink(missing_ok=True)
 
-    info(f"train: {cfg.model}, {model.num_gaussians} Gaussians, {len(train_idx)} train / {len(test_idx)} test views "
+    info(f"train: {cfg.model} on {device.type}, {model.num_gaussians} Gaussians, {len(train_idx)} train / {len(test_idx)} test views "
          f"({dataset.views[0].width}×{dataset.views[0].height}), steps {start_step + 1}..{cfg.max_steps}, "
          f"seed {cfg.seed}")
     t0 = time.perf_counter()
@@ -340,7 +341,8 @@ def _new_session(cfg: TrainConfig, model, dataset, train_idx: list[int]) -> _Ses
     scheduler = ExponentialDecay(optimizer, cfg.max_steps)
     strategy = None
     if getattr(model, "gaussians", None) is not None and cfg.densify.enabled:
-        strategy = DensityStrategy(cfg.densify, scene_extent(dataset), model.num_gaussians)
+        strategy = DensityStrategy(cfg.densify, scene_extent(dataset), model.num_gaussians,
+                                   device=model.gaussians["means"].device)
     return _Session(model=model, optimizer=optimizer, scheduler=scheduler, strategy=strategy,
                     sampler=ViewSampler(train_idx, cfg.seed),
                     split_generator=torch.Generator().manual_seed(cfg.seed + 1))
@@ -413,6 +415,17 @@ def evaluate(model, cameras, images, indices: list[int], cfg: TrainConfig, step:
         if min(rgb.shape[:2]) >= 11:  # SSIM needs a whole 11×11 window
             ssims.append(float(ssim(rgb, images[i])))
     return {"test_psnr": float(np.mean(psnrs)), "test_ssim": float(np.mean(ssims)) if ssims else None}
+
+
+def training_device(backend: str) -> torch.device:
+    """CUDA for --backend cuda (an error without it) and for auto when CUDA and gsplat are there."""
+    from .raster.api import _gsplat_available
+
+    cuda_ready = torch.cuda.is_available() and _gsplat_available()
+    if backend == "cuda" and not cuda_ready:
+        what = "no CUDA device is visible" if not torch.cuda.is_available() else "gsplat is not installed"
+        raise UserError(f"--backend cuda: {what} (pip install -c constraints.txt -e '.[cuda]' on a CUDA machine)")
+    return torch.device("cuda" if backend == "cuda" or (backend == "auto" and cuda_ready) else "cpu")
 
 
 def _finite_params(optimizer: torch.optim.Optimizer) -> bool:

@@ -17,6 +17,8 @@ class ScatterGroup(click.Group):
     """Turns library errors into one line and an exit code; ``--debug`` shows the traceback."""
 
     def invoke(self, ctx: click.Context):
+        from rich.markup import escape
+
         from pipelines.common.console import console
         from pipelines.common.errors import UserError
 
@@ -26,7 +28,7 @@ class ScatterGroup(click.Group):
             if ctx.obj and ctx.obj.get("debug"):
                 raise
             console.quiet = False
-            console.print(f"[red]error:[/red] {exc}", markup=True, highlight=False, soft_wrap=True)
+            console.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False, soft_wrap=True)
             sys.exit(exc.exit_code)
         except KeyboardInterrupt:
             if ctx.obj and ctx.obj.get("debug"):
@@ -40,7 +42,8 @@ class ScatterGroup(click.Group):
                 raise
             console.quiet = False
             console.print(
-                f"[red]internal error:[/red] {type(exc).__name__}: {exc} (re-run with --debug for the traceback)",
+                f"[red]internal error:[/red] {type(exc).__name__}: {escape(str(exc))} "
+                "(re-run with --debug for the traceback)",
                 soft_wrap=True,
             )
             sys.exit(1)

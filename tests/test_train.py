@@ -309,3 +309,30 @@ def test_poisoned_learning_rate_stops_at_step_one(scene, tmp_path):
     work = _copy_scene(scene, tmp_path)
     with pytest.raises(UserError, match="non-finite parameters at step 1; no checkpoint was written yet"):
         run(_cfg(work, learning_rates=GaussianLearningRates(opacity=float("inf"))))
+
+
+def test_backend_cuda_without_cuda_fails_before_writing(scene, tmp_path):
+    import torch
+
+    from pipelines.train import run
+
+    if torch.cuda.is_available():
+        pytest.skip("a CUDA device is present")
+    work = _copy_scene(scene, tmp_path)
+    with pytest.raises(UserError, match="--backend cuda: no CUDA device"):
+        run(_cfg(work, max_steps=5, backend="cuda"))
+    assert not (work / "train").exists()
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif("cuda" not in available_backends(), reason="needs a CUDA device and gsplat")
+def test_cuda_training_matches_cpu_training(scene, tmp_path):
+    """The same run on gsplat and on the native CPU kernel reaches the same test PSNR (within 0.5 dB)."""
+    from pipelines.train import run
+
+    results = {}
+    for backend in ("cpu", "cuda"):
+        run_dir = run(_cfg(_copy_scene(scene, tmp_path / backend), max_steps=60, backend=backend))
+        manifest = json.loads((run_dir / "manifest.json").read_text())
+        results[backend] = manifest["result"]["test_psnr"]
+    assert abs(results["cpu"] - results["cuda"]) < 0.5, results

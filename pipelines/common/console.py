@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 
 from rich.console import Console
+from rich.markup import escape
 from rich.text import Text
 from rich.progress import (
     BarColumn,
@@ -43,7 +44,7 @@ def warn(message: str) -> None:
     # Warnings are shown even with -q.
     quiet = console.quiet
     console.quiet = False
-    console.print(f"[yellow]warning:[/yellow] {message}", soft_wrap=True)
+    console.print(f"[yellow]warning:[/yellow] {escape(message)}", soft_wrap=True)
     console.quiet = quiet
 
 

@@ -54,11 +54,11 @@ class GaussianLearningRates:
     background: float = 1e-2  # the learned background colour (not a 3DGS parameter)
 
 
-def camera_from_view(view) -> Camera:
+def camera_from_view(view, device: torch.device | str = "cpu") -> Camera:
     """The rasterizer camera of a dataset `View` (COLMAP world-to-camera, OpenCV axes)."""
     return Camera(
-        viewmat=torch.tensor(np.asarray(view.cam_from_world), dtype=torch.float32),
-        K=torch.tensor(np.asarray(view.K), dtype=torch.float32),
+        viewmat=torch.tensor(np.asarray(view.cam_from_world), dtype=torch.float32, device=device),
+        K=torch.tensor(np.asarray(view.K), dtype=torch.float32, device=device),
         width=int(view.width),
         height=int(view.height),
     )
@@ -79,6 +79,16 @@ class GaussianSplatModel:
         self.background = torch.nn.Parameter(torch.tensor(background, dtype=torch.float32),
                                              requires_grad=learn_background)
         self.learn_background = learn_background
+        self.device = torch.device("cpu")
+
+    def to(self, device: torch.device | str) -> "GaussianSplatModel":
+        """Move the parameters (before the optimiser is built on them)."""
+        self.device = torch.device(device)
+        for k in G.PARAM_NAMES:
+            self.gaussians[k] = torch.nn.Parameter(self.gaussians[k].detach().to(self.device).contiguous())
+        self.background = torch.nn.Parameter(self.background.detach().to(self.device),
+                                             requires_grad=self.learn_background)
+        return self
 
     @property
     def num_gaussians(self) -> int:
@@ -115,8 +125,9 @@ class GaussianSplatModel:
         params = state["gaussians"]
         G.check_params(params)
         for k in G.PARAM_NAMES:
-            self.gaussians[k] = torch.nn.Parameter(params[k].clone().contiguous())
-        self.background = torch.nn.Parameter(state["background"].clone(), requires_grad=self.learn_background)
+            self.gaussians[k] = torch.nn.Parameter(params[k].to(self.device).clone().contiguous())
+        self.background = torch.nn.Parameter(state["background"].to(self.device).clone(),
+                                             requires_grad=self.learn_background)
 
     def to_ply(self) -> GaussianPly:
         return G.params_to_ply(dict(self.gaussians.items()))

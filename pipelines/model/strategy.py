@@ -117,14 +117,16 @@ class DensityStrategy:
         → optimizer.step(); optimizer.zero_grad() → step_post_optimizer (refine / reset)
     """
 
-    def __init__(self, cfg: DensifyConfig, extent: float, num_gaussians: int):
+    def __init__(self, cfg: DensifyConfig, extent: float, num_gaussians: int,
+                 device: torch.device | str = "cpu"):
         self.cfg = cfg
         self.extent = float(extent)
-        self.state: dict[str, Tensor] = self.initial_state(num_gaussians)
+        self.device = torch.device(device)  # where the Gaussians live; the statistics live there too
+        self.state: dict[str, Tensor] = self.initial_state(num_gaussians, self.device)
 
     @staticmethod
-    def initial_state(n: int) -> dict[str, Tensor]:
-        return {"grad2d": torch.zeros(n), "count": torch.zeros(n), "max_radii": torch.zeros(n)}
+    def initial_state(n: int, device: torch.device | str = "cpu") -> dict[str, Tensor]:
+        return {key: torch.zeros(n, device=device) for key in ("grad2d", "count", "max_radii")}
 
     def state_dict(self) -> dict[str, Tensor]:
         return {k: v.clone() for k, v in self.state.items()}
@@ -133,7 +135,7 @@ class DensityStrategy:
         missing = {"grad2d", "count", "max_radii"} - set(state)
         if missing:
             raise ValueError(f"strategy state lacks {sorted(missing)}")
-        self.state = {k: state[k].clone() for k in ("grad2d", "count", "max_radii")}
+        self.state = {k: state[k].to(self.device).clone() for k in ("grad2d", "count", "max_radii")}
 
     # ---- hooks ----
     def step_pre_backward(self, means2d: Tensor) -> None:
@@ -191,7 +193,8 @@ class DensityStrategy:
             k = cfg.split_count
             scales = torch.exp(params["log_scales"][split_idx]).repeat(k, 1)  # [kS, 3]
             rot = quat_to_rotmat(params["quats"][split_idx]).repeat(k, 1, 1)
-            offsets = torch.randn(scales.shape, generator=generator, dtype=scales.dtype) * scales
+            # drawn on the CPU generator (checkpointed with the run), then moved: same numbers on every device
+            offsets = torch.randn(scales.shape, generator=generator, dtype=scales.dtype).to(scales.device) * scales
             children = {name: params[name][split_idx].repeat(k, *([1] * (params[name].dim() - 1)))
                         for name in PARAM_NAMES}
             children["means"] = children["means"] + (rot @ offsets[..., None])[..., 0]
@@ -205,20 +208,21 @@ class DensityStrategy:
 
         # prune: the split originals, transparent ones and (after the first reset) oversized ones
         total = n + num_new
-        remove = torch.zeros(total, dtype=torch.bool)
+        device = params["means"].device
+        remove = torch.zeros(total, dtype=torch.bool, device=device)
         remove[split_idx] = True
         alpha = torch.sigmoid(params["opacity_logits"])
         low_opacity = alpha < cfg.prune_opacity
         remove |= low_opacity
-        large = torch.zeros(total, dtype=torch.bool)
+        large = torch.zeros(total, dtype=torch.bool, device=device)
         if cfg.prunes_large(step):
-            radii = torch.cat([self.state["max_radii"], torch.zeros(num_new)])
+            radii = torch.cat([self.state["max_radii"], torch.zeros(num_new, device=device)])
             world = torch.exp(params["log_scales"]).max(dim=-1).values
             large = (radii > cfg.prune_screen_fraction) | (world > cfg.prune_world_fraction * self.extent)
             remove |= large
         if remove.any():
             self._keep(params, optimizer, ~remove)
-        self.state = self.initial_state(params["means"].shape[0])
+        self.state = self.initial_state(params["means"].shape[0], device)
         return {"cloned": int(clone_idx.numel()), "split": int(split_idx.numel()),
                 "pruned": int(remove.sum()) - int(split_idx.numel())}
 
@@ -236,7 +240,7 @@ class DensityStrategy:
         return clone & keep, split & keep
 
     def reset_opacity(self, params, optimizer) -> None:
-        ceiling = _logit(torch.tensor(self.cfg.reset_opacity))
+        ceiling = _logit(torch.tensor(self.cfg.reset_opacity, device=params["opacity_logits"].device))
         new = torch.minimum(params["opacity_logits"], ceiling)
         self._replace(params, optimizer, "opacity_logits", new, lambda moment: torch.zeros_like(moment))
 
