@@ -42,8 +42,10 @@ demo: setup
 test: setup
 	$(BIN)/python -m pytest -q -p no:cacheprovider tests
 
+# CPU benchmarks; benchmarks/bench_cuda.py (CUDA vs CPU) needs a GPU and gsplat, run it by hand there.
 bench: setup
-	@for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done
+	@for b in calibrate synth raster train; do $(BIN)/python benchmarks/bench_$$b.py || exit 1; done
+	$(BIN)/python benchmarks/bench_train.py --quality
 
 clean:
 	rm -rf work build *.egg-info
