@@ -105,7 +105,9 @@ def clean_points(xyz, rgb, centers, radius, cfg: SeedConfig):
     # Each normal points to the side its nearest camera is on (a surface is seen from its front).
     pts = np.asarray(cloud.points)
     normals = np.asarray(cloud.normals)
-    nearest = centers[np.argmin(((pts[:, None, :] - centers[None]) ** 2).sum(-1), axis=1)]
+    from scipy.spatial import cKDTree
+
+    nearest = centers[cKDTree(centers).query(pts)[1]]
     flip = ((nearest - pts) * normals).sum(1) < 0
     normals[flip] *= -1
     cloud.normals = o3d.utility.Vector3dVector(normals)

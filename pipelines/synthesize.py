@@ -32,7 +32,6 @@ from .common.errors import UserError
 PRESETS = ("clear", "fog", "underwater")
 PHASES = ("hg", "sggx")
 GT_MODES = ("all", "test")
-TEST_EVERY = 8  # SPEC §5: every 8th image, sorted by name, is held out for testing
 FORMAT_VERSION = 1
 
 Vec3 = tuple[float, float, float]
@@ -195,7 +194,9 @@ def build_lighting(cfg: SynthConfig):
 
 
 def test_view_indices(n_views: int) -> list[int]:
-    return list(range(0, n_views, TEST_EVERY))
+    from .scene.dataset import test_indices
+
+    return test_indices(n_views)
 
 
 def _check_out(out: Path, overwrite: bool) -> None:
@@ -257,12 +258,8 @@ def run(cfg: SynthConfig) -> Path:
     medium_params = validate(cfg)
     out = Path(cfg.out)
     _check_out(out, cfg.overwrite)
-    staging = out.with_name(f".{out.name}.staging-{os.getpid()}")
     try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        if staging.exists():
-            shutil.rmtree(staging)
-        staging.mkdir()
+        staging = atomic.new_staging_dir(out)
     except OSError as exc:
         raise UserError(f"cannot write here ({exc.strerror or exc})", out) from None
 

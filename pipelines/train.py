@@ -41,15 +41,16 @@ from .common.checkpoint import (
 )
 from .common.console import info, progress
 from .common.errors import UserError
-from .common.stage import MANIFEST, config_to_dict, hash_inputs, read_manifest, require_done
+from .common.stage import MANIFEST, hash_inputs, read_manifest, require_done
+from .common.stage import comparable_config as stage_comparable_config
 from .model.registry import MODELS, GaussianLearningRates, camera_from_view, scene_extent
 from .model.strategy import DensifyConfig, DensityStrategy
 
 METRICS = "metrics.jsonl"
 POINT_CLOUD = "point_cloud.ply"
 CKPT_DIR = "ckpts"
-# Options that change how a run talks or where it resumes, not what it computes.
-_NOT_COMPARED = {"work", "force", "resume", "num_threads", "fail_at_step", "keep_checkpoints"}
+# Beyond the stages' common list: options that change where a run resumes or what it keeps on disk.
+_NOT_COMPARED = frozenset({"resume", "fail_at_step", "keep_checkpoints"})
 
 
 class TrainingInterrupted(UserError):
@@ -108,7 +109,7 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
 
 
 def comparable_config(cfg: TrainConfig) -> dict[str, Any]:
-    return {k: v for k, v in config_to_dict(cfg).items() if k not in _NOT_COMPARED}
+    return stage_comparable_config(cfg, also_ignore=_NOT_COMPARED)
 
 
 class ExponentialDecay:

@@ -24,10 +24,10 @@ def read_rgb(path: Path) -> np.ndarray:
 
 
 def cam_from_world(image) -> np.ndarray:
-    """pycolmap adapter: the image's world-to-camera pose as a 3×4 matrix (a method in 4.x, a property before)."""
-    pose = image.cam_from_world
-    pose = pose() if callable(pose) else pose
-    return np.asarray(pose.matrix())
+    """The image's world-to-camera pose as a 3×4 matrix (through the project's one pycolmap adapter)."""
+    from pipelines.scene.colmap import cam_from_world as adapter
+
+    return adapter(image)[:3]
 
 
 def tree_hashes(root: Path) -> dict[str, str]:

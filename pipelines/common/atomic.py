@@ -101,6 +101,37 @@ def sha256_path(path: Path) -> str:
     return sha256_tree(path) if path.is_dir() else sha256_file(path)
 
 
+def new_staging_dir(target: Path) -> Path:
+    """An empty folder beside ``target`` (``.NAME.staging-PID``) to write into before ``replace_dir``.
+
+    Staging folders left by killed runs (whose process no longer exists) are removed first.
+    """
+    target = Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    for leftover in target.parent.glob(f".{target.name}.staging-*"):
+        try:
+            pid = int(leftover.name.rsplit("-", 1)[1])
+        except ValueError:
+            continue
+        if pid != os.getpid() and not _process_alive(pid):
+            shutil.rmtree(leftover, ignore_errors=True)
+    staging = target.with_name(f".{target.name}.staging-{os.getpid()}")
+    if staging.exists():
+        shutil.rmtree(staging)
+    staging.mkdir()
+    return staging
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def replace_dir(staging: Path, target: Path) -> None:
     """Move a fully written ``staging`` folder onto ``target``, keeping the old one until the swap."""
     staging, target = Path(staging), Path(target)

@@ -15,7 +15,6 @@ import dataclasses
 import json
 import shutil
 import time
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -113,7 +112,7 @@ def run_stage(
     Returns ``stage_dir``. The body writes only inside ``ctx.staging``.
     """
     stage_dir = Path(stage_dir)
-    config_dict = config_to_dict(config)
+    config_dict = comparable_config(config)
     input_hashes = hash_inputs(inputs)
     previous = read_manifest(stage_dir)
     if stage_dir.exists() and previous is None and any(stage_dir.iterdir()):
@@ -126,18 +125,14 @@ def run_stage(
         and previous is not None
         and previous.get("status") == "done"
         and previous.get("inputs") == input_hashes
-        and previous.get("config") == _comparable(config_dict)
+        and previous.get("config") == config_dict
     ):
         info(f"[green]{name}[/green]: up to date, skipped (inputs and config unchanged; --force re-runs) → {stage_dir}")
         return stage_dir
     if previous is not None and previous.get("status") == "done" and not force:
         info(f"[yellow]{name}[/yellow]: inputs or config changed, re-running")
 
-    _remove_stale_staging(stage_dir)
-    staging = stage_dir.with_name(f".{stage_dir.name}.staging-{os.getpid()}")
-    if staging.exists():
-        shutil.rmtree(staging)
-    staging.mkdir(parents=True)
+    staging = atomic.new_staging_dir(stage_dir)
     ctx = StageContext(name=name, staging=staging)
     started = time.time()
     t0 = time.perf_counter()
@@ -151,7 +146,7 @@ def run_stage(
             "started": time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(started)),
             "wall_s": round(time.perf_counter() - t0, 3),
             "inputs": input_hashes,
-            "config": _comparable(config_dict),
+            "config": config_dict,
             "outputs": ctx.outputs,
             "timings": ctx.timings,
             **({"extra": ctx.extra} if ctx.extra else {}),
@@ -164,30 +159,11 @@ def run_stage(
     return stage_dir
 
 
-def _remove_stale_staging(stage_dir: Path) -> None:
-    """Delete staging folders left by runs that were killed (their process no longer exists)."""
-    for leftover in stage_dir.parent.glob(f".{stage_dir.name}.staging-*"):
-        try:
-            pid = int(leftover.name.rsplit("-", 1)[1])
-        except ValueError:
-            continue
-        if pid != os.getpid() and not _alive(pid):
-            shutil.rmtree(leftover, ignore_errors=True)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 # Options that change how a stage talks, not what it computes, are left out of the comparison.
-_NOT_COMPARED = {"force", "overwrite", "debug", "verbose", "quiet", "work", "num_threads"}
+NOT_COMPARED = frozenset({"force", "overwrite", "debug", "verbose", "quiet", "work", "num_threads"})
 
 
-def _comparable(config_dict: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in config_dict.items() if k not in _NOT_COMPARED}
+def comparable_config(config: Any, also_ignore: frozenset[str] | set[str] = frozenset()) -> dict[str, Any]:
+    """The resolved config as recorded and compared in manifests (see NOT_COMPARED)."""
+    config_dict = config if isinstance(config, dict) else config_to_dict(config)
+    return {k: v for k, v in config_dict.items() if k not in NOT_COMPARED and k not in also_ignore}

@@ -30,7 +30,9 @@ def read_image(path: Path) -> np.ndarray:
 
     path = Path(path)
     data = np.fromfile(str(path), dtype=np.uint8) if path.is_file() else None
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data is not None and data.size else None
+    # IGNORE_ORIENTATION: the pixels COLMAP sees (it ignores EXIF rotation), so they match the model
+    flags = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
+    image = cv2.imdecode(data, flags) if data is not None and data.size else None
     if image is None:
         raise UserError("cannot be read as an image (corrupt, truncated or unsupported format)", path)
     return np.ascontiguousarray(image[:, :, ::-1])

@@ -18,6 +18,11 @@ from . import colmap as colmap_io
 TEST_EVERY = 8  # every 8th image, sorted by name (0, 8, 16, ...), is held out for testing
 
 
+def test_indices(n_views: int) -> list[int]:
+    """Indices of the held-out views among ``n_views`` sorted by name: 0, 8, 16, ..."""
+    return list(range(0, n_views, TEST_EVERY))
+
+
 @dataclass
 class Track:
     """One SfM point and where each view sees it."""
@@ -44,7 +49,7 @@ class Dataset:
 
     def split(self, which: str) -> list[int]:
         """Indices of 'train' or 'test' views (every TEST_EVERY-th by name is test)."""
-        test = [i for i in range(len(self.views)) if i % TEST_EVERY == 0] if len(self.views) >= 2 else []
+        test = test_indices(len(self.views)) if len(self.views) >= 2 else []
         if which == "test":
             return test
         if which == "train":
