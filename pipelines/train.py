@@ -13,8 +13,11 @@ stopped (the checkpoint holds parameters, Adam moments, the lr schedule, the den
 every RNG). Steps count from 1; step s is the s-th optimiser update.
 
 One step: pick a training view (a shuffled pass over the train split, as 3DGS), render it, loss
-0.8·L1 + 0.2·(1 − SSIM), backward, density statistics, Adam step, then refine / opacity reset when the
-schedule says so. The SH degree starts at 0 and rises by one every ``sh_degree_interval`` steps.
+0.8·L1 + 0.2·(1 − SSIM) plus the model's own regularisers (``model.regularizers``, each logged), backward,
+density statistics, Adam step, then refine / opacity reset when the schedule says so. The SH degree
+starts at 0 and rises by one every ``sh_degree_interval`` steps. The loop knows no model by name: models
+with a medium add their logged values (``model.log_values``) and files (``model.artifacts``, e.g.
+``medium.json``) through the model interface.
 """
 
 from __future__ import annotations
@@ -43,7 +46,8 @@ from .common.console import info, progress
 from .common.errors import UserError
 from .common.stage import MANIFEST, hash_inputs, read_manifest, require_done
 from .common.stage import comparable_config as stage_comparable_config
-from .model.registry import MODELS, GaussianLearningRates, camera_from_view, scene_extent
+from .model.hybrid import MediumConfig
+from .model.registry import MEDIUM_MODELS, MODELS, GaussianLearningRates, camera_from_view, scene_extent
 from .model.strategy import DensifyConfig, DensityStrategy
 
 METRICS = "metrics.jsonl"
@@ -77,6 +81,7 @@ class TrainConfig:
     learning_rates: GaussianLearningRates = field(default_factory=GaussianLearningRates)
     background: tuple[float, float, float] = (0.5, 0.5, 0.5)  # initial value when learned
     learn_background: bool = True
+    medium: MediumConfig | None = None  # the medium branch of hybrid models (None: the defaults for them)
     keep_checkpoints: int = 3  # newest checkpoints kept on disk (0: all)
     num_threads: int | None = None
     resume: bool = False
@@ -105,7 +110,18 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
     if not run_name.replace("-", "").replace("_", "").replace(".", "").isalnum() or run_name.startswith("."):
         raise UserError(f"--run must be a plain folder name (letters, digits, - _ .), got {run_name!r}")
     densify = cfg.densify if cfg.densify is not None else default_densify(cfg.max_steps)
-    return replace(cfg, run_name=run_name, densify=densify, background=tuple(float(c) for c in cfg.background))
+    medium = cfg.medium
+    if cfg.model in MEDIUM_MODELS:
+        medium = medium if medium is not None else MediumConfig()
+        try:
+            medium.check()
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+    elif medium is not None:
+        raise UserError(f"--model {cfg.model} has no medium; the medium options apply to "
+                        f"{', '.join(sorted(MEDIUM_MODELS))}")
+    return replace(cfg, run_name=run_name, densify=densify, medium=medium,
+                   background=tuple(float(c) for c in cfg.background))
 
 
 def comparable_config(cfg: TrainConfig) -> dict[str, Any]:
@@ -292,7 +308,7 @@ def run(cfg: TrainConfig) -> Path:
             progress() as bar:
         task = bar.add_task(f"train {cfg.run_name}", total=cfg.max_steps, completed=start_step, stats="")
         for step in range(start_step + 1, cfg.max_steps + 1):
-            loss_value, train_psnr = _train_step(cfg, session, step, images, cameras)
+            loss_value, train_psnr, extra = _train_step(cfg, session, step, images, cameras)
             if not math.isfinite(loss_value) or not _finite_params(session.optimizer):
                 what = "loss" if not math.isfinite(loss_value) else "parameters"
                 good = f"last good checkpoint {last_ckpt}" if last_ckpt else "no checkpoint was written yet"
@@ -304,7 +320,8 @@ def run(cfg: TrainConfig) -> Path:
                 row = {"step": step, "loss": loss_value, "train_psnr": train_psnr,
                        "num_gaussians": session.model.num_gaussians,
                        "sh_degree": sh_degree_at(step, cfg.sh_degree_interval, cfg.max_sh_degree),
-                       "lr_means": session.optimizer.param_groups[0]["lr"]}
+                       "lr_means": session.optimizer.param_groups[0]["lr"], **extra,
+                       **session.model.log_values()}
                 if evaluate_now or step == cfg.max_steps:
                     final_eval = evaluate(session.model, cameras, images, test_idx, cfg, step)
                     row.update(final_eval)
@@ -324,10 +341,13 @@ def run(cfg: TrainConfig) -> Path:
     from .io.ply import write_gaussian_ply
 
     write_gaussian_ply(run_dir / POINT_CLOUD, session.model.to_ply())
+    artifacts = session.model.artifacts()
+    for file_name, content in artifacts.items():
+        atomic.write_json(run_dir / file_name, content)
     record.update({
         "status": "done", "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "wall_s": round(time.perf_counter() - t0, 3),
-        "outputs": {"point_cloud": POINT_CLOUD, "metrics": METRICS,
+        "outputs": {"point_cloud": POINT_CLOUD, "metrics": METRICS, **{Path(n).stem: n for n in artifacts},
                     "checkpoint": str(last_ckpt.relative_to(run_dir)) if last_ckpt else None},
         "result": {"steps": cfg.max_steps, "num_gaussians": session.model.num_gaussians, **final_eval},
     })
@@ -370,7 +390,8 @@ def _restore(session: _Session, cfg: TrainConfig, path: Path, config: dict[str, 
     return int(data["step"])
 
 
-def _train_step(cfg: TrainConfig, s: _Session, step: int, images, cameras) -> tuple[float, float]:
+def _train_step(cfg: TrainConfig, s: _Session, step: int, images, cameras) -> tuple[float, float, dict[str, float]]:
+    """One optimiser update; returns (loss, train PSNR, the logged loss terms and render statistics)."""
     from .losses import photometric_loss
     from .metrics import psnr
 
@@ -382,11 +403,20 @@ def _train_step(cfg: TrainConfig, s: _Session, step: int, images, cameras) -> tu
     if s.strategy is not None:
         s.strategy.step_pre_backward(render.means2d)
     loss, _, _ = photometric_loss(render.rgb, target)
+    extra: dict[str, float] = {}
+    if render.transmission is not None:
+        extra["mean_transmission"] = float(render.transmission.detach().mean())
+    terms = s.model.regularizers(render)
+    if terms:
+        extra["loss_photo"] = float(loss.detach())
+    for name, value in terms.items():
+        loss = loss + value
+        extra[f"loss_{name}"] = float(value.detach())
     if cfg.fail_at_step is not None and step == cfg.fail_at_step:
         loss = loss * float("nan")
     loss_value = float(loss.detach())
     if not math.isfinite(loss_value):
-        return loss_value, float("nan")
+        return loss_value, float("nan"), extra
     loss.backward()
     if s.strategy is not None:
         s.strategy.step_post_backward(step, render.means2d, render.radii, camera.width, camera.height)
@@ -397,7 +427,7 @@ def _train_step(cfg: TrainConfig, s: _Session, step: int, images, cameras) -> tu
         if s.model.num_gaussians == 0:
             raise UserError(f"density control pruned every Gaussian at step {step} ({done}); "
                             "raise --prune-opacity or use --no-densify")
-    return loss_value, psnr(render.rgb.detach().clamp(0, 1), target)
+    return loss_value, psnr(render.rgb.detach().clamp(0, 1), target), extra
 
 
 @torch.no_grad()
@@ -478,3 +508,51 @@ def _stats_text(row: dict[str, Any]) -> str:
         text += f"  test {row['test_psnr']:.2f} dB"
     return text
 
+
+
+def config_from_record(record: dict[str, Any], work: Path) -> TrainConfig:
+    """The TrainConfig of a run in ``work`` from its manifest's ``config`` (JSON types, nested dataclasses)."""
+    from dataclasses import fields
+
+    from .model.strategy import DensifyConfig
+
+    raw = dict(record)
+    names = {f.name for f in fields(TrainConfig)}
+    kwargs = {k: v for k, v in raw.items() if k in names}
+    kwargs["work"] = Path(work)
+    if kwargs.get("densify") is not None:
+        kwargs["densify"] = DensifyConfig(**kwargs["densify"])
+    if kwargs.get("learning_rates") is not None:
+        kwargs["learning_rates"] = GaussianLearningRates(**kwargs["learning_rates"])
+    if kwargs.get("medium") is not None:
+        kwargs["medium"] = MediumConfig(**kwargs["medium"])
+    if kwargs.get("background") is not None:
+        kwargs["background"] = tuple(kwargs["background"])
+    return TrainConfig(**kwargs)
+
+
+def load_run(run_dir: Path, device: torch.device | str = "cpu"):
+    """(model, dataset, cfg, step) of a finished or checkpointed run, from its newest checkpoint."""
+    from dataclasses import replace as dc_replace
+
+    from .io.ply import read_gaussian_ply
+    from .scene.dataset import load_dataset
+
+    run_dir = Path(run_dir)
+    manifest = read_manifest(run_dir)
+    if manifest is None:
+        raise UserError(f"not a train run (no {MANIFEST})", run_dir)
+    ckpt = latest_checkpoint(run_dir / CKPT_DIR)
+    if ckpt is None:
+        raise UserError("the run has no checkpoint yet", run_dir)
+    cfg = config_from_record(manifest["config"], run_dir.parent.parent)  # WORK/train/<run>
+    work = Path(cfg.work)
+    dataset = load_dataset(work / "calibrate", downscale=cfg.downscale)
+    build_cfg = cfg
+    if cfg.medium is not None:  # the checkpoint replaces the starting medium: skip the haze-lines pass
+        build_cfg = dc_replace(cfg, medium=dc_replace(cfg.medium, init="default"))
+    model = MODELS[cfg.model](read_gaussian_ply(work / "seed" / "gaussians_init.ply"), dataset, build_cfg)
+    data = load_checkpoint(ckpt)
+    model.to(device)
+    model.load_state_dict(data["model"])
+    return model, dataset, cfg, int(data["step"])

@@ -8,7 +8,7 @@ Gaussians expose them as ``gaussians`` (a ParameterDict the density strategy edi
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable, Protocol
 
 import numpy as np
@@ -27,14 +27,23 @@ class Render:
     depth: Tensor  # [H, W, 1]
     means2d: Tensor  # [N, 2] projected centres; .grad holds dL/d(means2d) after backward
     radii: Tensor  # [N] int32, 0 where culled
+    # With ``components=True`` (SPEC §1): Ĵ, Î_surf, Î_vol and the transmission, each [H, W, 3].
+    # Training renders of a medium model carry only the transmission, as its mean over RGB, [H, W, 1].
+    clean: Tensor | None = None  # Ĵ = Σ T_i α_i c_i + T_N · (clean colour of what lies beyond: the sky)
+    surface: Tensor | None = None  # Î_surf = Σ T_i α_i τ_i c_i
+    medium: Tensor | None = None  # Î_vol = Σ T_i α_i (1 − τ_i) A_i + T_N A_∞
+    transmission: Tensor | None = None  # Σ T_i α_i τ_i + T_N τ(far)
 
 
 class Model(Protocol):
     name: str
     gaussians: torch.nn.ParameterDict | None
 
-    def render(self, camera: Camera, *, sh_degree: int, backend: str) -> Render: ...
+    def render(self, camera: Camera, *, sh_degree: int, backend: str, components: bool = False) -> Render: ...
     def param_groups(self) -> list[dict[str, Any]]: ...
+    def regularizers(self, render: Render) -> dict[str, Tensor]: ...  # weighted terms added to the loss
+    def log_values(self) -> dict[str, Any]: ...  # extra metrics.jsonl fields at a logged step
+    def artifacts(self) -> dict[str, dict[str, Any]]: ...  # JSON files for the run folder, by name
     def state_dict(self) -> dict[str, Any]: ...
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
     def to_ply(self) -> GaussianPly: ...
@@ -94,7 +103,8 @@ class GaussianSplatModel:
     def num_gaussians(self) -> int:
         return int(self.gaussians["means"].shape[0])
 
-    def render(self, camera: Camera, *, sh_degree: int, backend: str = "auto") -> Render:
+    def splats(self, camera: Camera, sh_degree: int) -> tuple[GaussianParams, Tensor]:
+        """The rasterizer's Gaussians and their clean colours c_i [N, 3] toward ``camera``."""
         p = self.gaussians
         rot, t = camera.viewmat[:3, :3], camera.viewmat[:3, 3]
         center = -(rot.T @ t)
@@ -102,8 +112,26 @@ class GaussianSplatModel:
         dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         colors = G.sh_to_rgb(p["sh_dc"], p["sh_rest"], dirs, sh_degree)
         params = GaussianParams(means=p["means"], quats=p["quats"], scales=G.scales(p), opacities=G.opacity(p))
+        return params, colors
+
+    def render(self, camera: Camera, *, sh_degree: int, backend: str = "auto", components: bool = False) -> Render:
+        """Clear air: τ = 1 and no medium, so Ĵ = Î_surf = the render and Î_vol = 0."""
+        params, colors = self.splats(camera, sh_degree)
         out = rasterize(params, camera, colors, backend=backend, background=self.background)
-        return Render(rgb=out.colors, alpha=out.alpha, depth=out.depth, means2d=out.means2d, radii=out.radii)
+        render = Render(rgb=out.colors, alpha=out.alpha, depth=out.depth, means2d=out.means2d, radii=out.radii)
+        if components:
+            render = replace(render, clean=out.colors, surface=out.colors, medium=torch.zeros_like(out.colors),
+                             transmission=torch.ones_like(out.colors))
+        return render
+
+    def regularizers(self, render: Render) -> dict[str, Tensor]:
+        return {}
+
+    def log_values(self) -> dict[str, Any]:
+        return {}
+
+    def artifacts(self) -> dict[str, dict[str, Any]]:
+        return {}
 
     def param_groups(self) -> list[dict[str, Any]]:
         lr = self.lrs
@@ -144,4 +172,12 @@ def scene_extent(dataset) -> float:
     return 1.1 * float(dataset.scene_radius)
 
 
-MODELS: dict[str, Callable[..., Model]] = {"3dgs": build_3dgs}
+def _build_hybrid(init: GaussianPly, dataset, cfg) -> Model:
+    from .hybrid import build_hybrid
+
+    return build_hybrid(init, dataset, cfg)
+
+
+MODELS: dict[str, Callable[..., Model]] = {"3dgs": build_3dgs, "hybrid": _build_hybrid}
+# models with a medium branch (they take --medium and the medium options)
+MEDIUM_MODELS = frozenset({"hybrid"})

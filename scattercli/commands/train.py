@@ -43,13 +43,25 @@ def _model_names() -> list[str]:
 @click.option("--max-gaussians", type=int, default=None, help="Stop growing at this many Gaussians [0: no cap].")
 @click.option("--learn-background/--fixed-background", default=True, show_default=True,
               help="Learn the background colour (starts at grey) or keep it at grey.")
+@click.option("--medium", "medium_kind", type=click.Choice(["fog", "water"]), default=None,
+              help="Medium of hybrid models: fog (SPEC §1-2) or water (SeaThru: separate direct and "
+                   "back-scatter extinction) [fog].")
+@click.option("--medium-grid", type=int, default=None, help="Medium grid nodes per axis [32].")
+@click.option("--medium-samples", type=int, default=None, help="Quadrature intervals per ray [32].")
+@click.option("--medium-eval", type=click.Choice(["frustum", "gaussian"]), default=None,
+              help="Medium per view on a coarse frustum lattice, or K samples to every Gaussian [frustum].")
+@click.option("--medium-lr", type=float, default=None, help="Medium learning rate, decayed 10× over the run [5e-4].")
+@click.option("--medium-tv", type=float, default=None, help="Weight of the medium's total-variation prior [1e-3].")
+@click.option("--medium-init", type=click.Choice(["hazelines", "default"]), default=None,
+              help="Start the airlight and extinction from single-image haze-lines, or from defaults [hazelines].")
 @click.option("--resume", is_flag=True, help="Continue an unfinished run from its newest checkpoint.")
 @threads_opt
 @force_opt
 def command(work: Path, model: str, run_name: str | None, max_steps: int, seed: int, backend: str,
             downscale: int, checkpoint_every: int, eval_every: int, log_every: int, sh_degree_interval: int,
             densify: bool, refine_start, refine_stop, refine_every, reset_every, grad_threshold, prune_opacity,
-            max_gaussians, learn_background: bool, resume: bool, num_threads, force: bool) -> None:
+            max_gaussians, learn_background: bool, medium_kind, medium_grid, medium_samples, medium_eval,
+            medium_lr, medium_tv, medium_init, resume: bool, num_threads, force: bool) -> None:
     """Train a model on WORK (needs finished `calibrate` and `seed`); outputs in WORK/train/NAME/.
 
     Step-counted density-control knobs default to the 3DGS schedule (tuned for 30k steps) compressed in
@@ -59,12 +71,16 @@ def command(work: Path, model: str, run_name: str | None, max_steps: int, seed: 
     \b
     Examples:
       scatter-recon train work/ --model 3dgs --max-steps 7000
+      scatter-recon train work/ --model hybrid --medium fog --max-steps 7000
+      scatter-recon train work/ --model hybrid --medium water --run water-hybrid
       scatter-recon train work/ --run quick --max-steps 2000 --eval-every 500 --downscale 2
       scatter-recon train work/ --run quick --max-steps 2000 --eval-every 500 --downscale 2 --resume
     """
     from dataclasses import replace
 
     from pipelines.common.errors import UserError
+    from pipelines.model.hybrid import MediumConfig
+    from pipelines.model.registry import MEDIUM_MODELS
     from pipelines.train import TrainConfig, default_densify, run
 
     if max_steps < 1:
@@ -77,7 +93,13 @@ def command(work: Path, model: str, run_name: str | None, max_steps: int, seed: 
                            **{k: v for k, v in knobs.items() if v is not None})
     except ValueError as exc:
         raise UserError(str(exc)) from None
-    run(TrainConfig(work=work, model=model, run_name=run_name, max_steps=max_steps, seed=seed, backend=backend,
+    medium_opts = {"kind": medium_kind, "resolution": medium_grid, "samples": medium_samples,
+                   "evaluation": medium_eval, "lr": medium_lr, "tv_weight": medium_tv, "init": medium_init}
+    given = {k: v for k, v in medium_opts.items() if v is not None}
+    if "lr" in given:
+        given["lr_final"] = given["lr"] / 10
+    medium = MediumConfig(**given) if model in MEDIUM_MODELS or given else None
+    run(TrainConfig(work=work, model=model, medium=medium, run_name=run_name, max_steps=max_steps, seed=seed, backend=backend,
                     downscale=downscale, checkpoint_every=checkpoint_every, eval_every=eval_every,
                     log_every=log_every, sh_degree_interval=sh_degree_interval, densify=strategy,
                     learn_background=learn_background, num_threads=num_threads, resume=resume, force=force))

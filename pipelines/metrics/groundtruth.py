@@ -1,0 +1,60 @@
+"""Scores against the ground truth of a synthetic scene (``scatter-recon synth`` layout, SPEC §6).
+
+    SCENE/gt/clean/<name>.png   medium-free radiance J (black where the ray hits nothing)
+    SCENE/gt/depth/<name>.npy   camera z-depth, inf where the ray hits nothing
+    SCENE/gt/medium.json        ``airlight`` (the veiling light for water)
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..common.errors import UserError
+
+
+def read_gt_clean(gt_dir: Path, name: str) -> np.ndarray | None:  # [H, W, 3] float32 in [0, 1]
+    from ..io.images import read_image
+
+    path = Path(gt_dir) / "clean" / (Path(name).stem + ".png")
+    return read_image(path).astype(np.float32) / 255.0 if path.is_file() else None
+
+
+def read_gt_depth(gt_dir: Path, name: str) -> np.ndarray | None:  # [H, W] float32, inf = nothing hit
+    path = Path(gt_dir) / "depth" / (Path(name).stem + ".npy")
+    if not path.is_file():
+        return None
+    depth = np.load(path, allow_pickle=False)
+    return depth[..., 0] if depth.ndim == 3 else depth
+
+
+def read_gt_airlight(gt_dir: Path) -> np.ndarray | None:  # [3]
+    path = Path(gt_dir) / "medium.json"
+    if not path.is_file():
+        return None
+    try:
+        value = json.loads(path.read_text(encoding="utf-8")).get("airlight")
+    except json.JSONDecodeError as exc:
+        raise UserError(f"not valid JSON ({exc.msg})", path) from None
+    return None if value is None else np.asarray(value, np.float64)
+
+
+def psnr_np(pred: np.ndarray, target: np.ndarray) -> float:
+    """PSNR in dB of two images in [0, 1] (inf when identical)."""
+    err = float(np.mean((np.asarray(pred, np.float64) - np.asarray(target, np.float64)) ** 2))
+    return float("inf") if err == 0 else 10.0 * np.log10(1.0 / err)
+
+
+def depth_absrel(pred: np.ndarray, truth: np.ndarray, hit: np.ndarray) -> tuple[float | None, float]:
+    """AbsRel = mean |D − D*| / D* over pixels where the true depth is finite and the render hit
+    something (``hit``); returns (AbsRel or None when no pixel qualifies, the fraction of the
+    finite-truth pixels that qualified)."""
+    pred, truth = np.asarray(pred, np.float64), np.asarray(truth, np.float64)
+    finite = np.isfinite(truth) & (truth > 0)
+    valid = finite & np.asarray(hit, bool)
+    fraction = float(valid.sum() / max(finite.sum(), 1))
+    if not valid.any():
+        return None, fraction
+    return float(np.mean(np.abs(pred[valid] - truth[valid]) / truth[valid])), fraction

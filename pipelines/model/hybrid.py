@@ -1,0 +1,205 @@
+"""`--model hybrid` ("ScatterSplatting", SPEC §4): 3D Gaussians for surfaces plus the volumetric medium.
+
+Per view (SPEC §1), with τ_i, S_i = (1 − τ_B,i) A_i from `medium_view` and c_i the Gaussians' SH colour:
+
+    c'_i = τ_i c_i + S_i,   C = Σ T_i α_i c'_i + T_N A_∞
+    Î_surf = Σ T_i α_i τ_i c_i,   Î_vol = Σ T_i α_i S_i + T_N A_∞,   Ĵ = Σ T_i α_i c_i + T_N bg
+
+bg is the medium's colour of what lies beyond the far bound (the sky): the clean image of a ray that
+hits nothing is that radiance seen without the medium, as `synth` writes gt/clean (its ``sky``). In
+water the far colour is unobservable (τ_B(far) ≈ 0) and stays where it started, at the veiling light.
+
+One rasterizer call composites the per-Gaussian channels: in training [c'_i, mean τ_i] (4 channels,
+the loss needs only C), with ``components=True`` [τ_i c_i, S_i, c_i, τ_i] (12 channels). A_∞ is added
+with the residual transmittance T_N = 1 − alpha afterwards, since it varies per pixel.
+
+Regulariser (recorded in the manifest with its weight): squared-difference total variation of the raw
+medium grid (Plenoxels), which keeps the medium low-frequency — it cannot take over surface texture —
+and fills cells no view constrains from their neighbours. The frustum lattice is itself coarse (one
+ray per ~16 pixels), so the medium image cannot carry the scene's detail either way.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..io.ply import GaussianPly
+from ..raster import Camera, rasterize
+from . import gaussians as G
+from .medium import MEDIA, MediumField, MediumInit
+from .medium_view import EVALUATIONS
+from .registry import GaussianSplatModel, Render, scene_extent
+
+
+@dataclass(frozen=True)
+class MediumConfig:
+    """Options of the medium branch (all recorded in the train manifest)."""
+
+    kind: str = "fog"  # fog: SPEC §1-2; water: SeaThru's two extinctions
+    resolution: int = 32  # grid nodes per axis over the contracted space [-2, 2]³ (half inside the box)
+    samples: int = 32  # K quadrature intervals per ray
+    evaluation: str = "frustum"  # frustum lattice per view, or "gaussian" (K samples to every Gaussian)
+    cell_px: float = 16.0  # frustum lattice spacing in pixels
+    max_rays: int = 32  # at most this many lattice rays per image axis
+    far_factor: float = 10.0  # far bound = far_factor × scene extent
+    lr: float = 5e-4  # Adam, on the raw grid and the lights (SPEC §5) ...
+    lr_final: float = 5e-5  # ... decayed exponentially to this
+    tv_weight: float = 1e-3  # total-variation prior on the raw grid
+    init: str = "hazelines"  # starting airlight and extinction: single-image haze-lines, or "default"
+    init_views: int = 8  # views the haze-lines initialisation looks at
+
+    def check(self) -> None:
+        if self.kind not in MEDIA:
+            raise ValueError(f"--medium must be one of {', '.join(MEDIA)}, got {self.kind!r}")
+        if self.evaluation not in EVALUATIONS:
+            raise ValueError(f"--medium-eval must be one of {', '.join(EVALUATIONS)}, got {self.evaluation!r}")
+        if self.init not in ("hazelines", "default"):
+            raise ValueError(f"--medium-init must be hazelines or default, got {self.init!r}")
+        for name in ("resolution", "samples", "max_rays", "init_views"):
+            if getattr(self, name) < 2:
+                raise ValueError(f"medium {name} must be at least 2, got {getattr(self, name)}")
+        for name in ("cell_px", "far_factor", "lr", "lr_final"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"medium {name} must be positive, got {getattr(self, name)}")
+        if self.tv_weight < 0:
+            raise ValueError(f"medium tv_weight must be ≥ 0, got {self.tv_weight}")
+
+
+class HybridModel(GaussianSplatModel):
+    name = "hybrid"
+
+    def __init__(self, params: dict[str, Tensor], extent: float, lrs, medium: MediumField, config: MediumConfig,
+                 init: MediumInit):
+        super().__init__(params, extent, lrs, background=(0.0, 0.0, 0.0), learn_background=False)
+        self.medium = medium
+        self.config = config
+        self.init = init
+        self.far = config.far_factor * extent
+
+    def to(self, device: torch.device | str) -> "HybridModel":
+        super().to(device)
+        self.medium.to(device)
+        return self
+
+    def view_medium(self, camera: Camera):
+        """The medium of one view (frustum lattice or exact per-Gaussian quadrature)."""
+        cfg = self.config
+        if cfg.evaluation == "frustum":
+            return EVALUATIONS["frustum"](self.medium, camera, self.far, cfg.samples, cell_px=cfg.cell_px,
+                                          max_rays=cfg.max_rays)
+        return EVALUATIONS["gaussian"](self.medium, camera, self.far, cfg.samples)
+
+    def render(self, camera: Camera, *, sh_degree: int, backend: str = "auto", components: bool = False) -> Render:
+        params, colors = self.splats(camera, sh_degree)
+        view = self.view_medium(camera)
+        med = view.lookup(params.means)
+        trans = med.trans_direct.to(colors.dtype)
+        scatter = med.scatter.to(colors.dtype)
+        if components:
+            channels = torch.cat([trans * colors, scatter, colors, trans], dim=-1)
+        else:
+            channels = torch.cat([trans * colors + scatter, trans.mean(-1, keepdim=True)], dim=-1)
+        out = rasterize(params, camera, channels, backend=backend)
+        far_radiance, far_trans = view.background()
+        residual = 1 - out.alpha  # T_N
+        far_radiance, far_trans = far_radiance.to(colors.dtype), far_trans.to(colors.dtype)
+        if components:
+            surface, inscatter, clean, trans_map = out.colors.split(3, dim=-1)
+            medium = inscatter + residual * far_radiance
+            clean = clean + residual * self.medium.background.to(colors.dtype)
+            return Render(rgb=surface + medium, alpha=out.alpha, depth=out.depth, means2d=out.means2d,
+                          radii=out.radii, clean=clean, surface=surface, medium=medium,
+                          transmission=trans_map + residual * far_trans)
+        rgb = out.colors[..., :3] + residual * far_radiance
+        transmission = out.colors[..., 3:] + residual * far_trans.mean(-1, keepdim=True)
+        return Render(rgb=rgb, alpha=out.alpha, depth=out.depth, means2d=out.means2d, radii=out.radii,
+                      transmission=transmission)
+
+    def regularizers(self, render: Render) -> dict[str, Tensor]:
+        from ..losses.medium import total_variation
+
+        if self.config.tv_weight == 0:
+            return {}
+        return {"medium_tv": self.config.tv_weight * total_variation(self.medium.params["grid"])}
+
+    def param_groups(self) -> list[dict[str, Any]]:
+        groups = super().param_groups()
+        cfg = self.config
+        p = self.medium.params
+        groups.append({"name": "medium_grid", "params": [p["grid"]], "lr": cfg.lr, "lr_final": cfg.lr_final})
+        groups.append({"name": "medium_lights", "params": [p["log_ambient"], p["log_sun"], p["sun_dir"],
+                                                           p["background_logit"]],
+                       "lr": cfg.lr, "lr_final": cfg.lr_final})
+        return groups
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "medium": self.medium.state_dict()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.medium.load_state_dict(state["medium"])
+
+    @torch.no_grad()
+    def log_values(self) -> dict[str, Any]:
+        return {"airlight": [round(float(a), 5) for a in self.medium.airlight()]}
+
+    @torch.no_grad()
+    def artifacts(self) -> dict[str, dict[str, Any]]:
+        m = self.medium
+        sigma_d, sigma_b = m.mean_sigma()
+
+        def vec(t: Tensor) -> list[float]:
+            return [float(x) for x in t.detach().cpu()]
+
+        info = {
+            "medium": m.kind,
+            "airlight": vec(m.airlight()),
+            "airlight_definition": "L_amb * (sum of sigma_B * albedo) / (sum of sigma_B) over the grid nodes inside "
+                                   "the scene box (rho * L_amb for a homogeneous medium; the veiling light for water)",
+            "ambient": vec(m.ambient), "sun_radiance": vec(m.sun_radiance), "sun_direction": vec(m.sun_direction),
+            "background": vec(m.background),
+            "mean_sigma_direct": vec(sigma_d), "mean_sigma_back": vec(sigma_b),
+            "scene_box": {"center": vec(m.box_center), "half_size": vec(m.box_half),
+                          "contraction": "inf-norm, outside the box maps to [-2, 2]^3"},
+            "far": self.far, "grid_resolution": m.resolution,
+            "init": {"airlight": list(self.init.airlight), "sigma": list(self.init.sigma),
+                     "sigma_back": list(self.init.sigma_back) if self.init.sigma_back else None,
+                     "source": self.config.init},
+            "units": "radiance in the units of the input images ([0, 1]); extinction per world unit",
+        }
+        return {"medium.json": info}
+
+
+def scene_box(dataset, points: np.ndarray, pad: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned box around the camera centres and the bulk (2-98 %) of the seed points, padded."""
+    centers = np.array([v.center for v in dataset.views], np.float64)
+    pts = np.asarray(points, np.float64)
+    parts = [centers]
+    if len(pts):
+        parts.append(np.percentile(pts, [2, 98], axis=0))
+    allp = np.concatenate(parts)
+    lo, hi = allp.min(0), allp.max(0)
+    center = (lo + hi) / 2
+    half = (hi - lo) / 2 * (1 + pad)
+    half = np.maximum(half, 1e-3 * max(float(half.max()), 1e-6) + 1e-6)
+    return center, half
+
+
+def build_hybrid(init: GaussianPly, dataset, cfg) -> HybridModel:
+    from .medium_init import initial_medium
+
+    mcfg: MediumConfig = cfg.medium
+    params = G.params_from_ply(init, cfg.max_sh_degree)
+    extent = scene_extent(dataset)
+    center, half = scene_box(dataset, init.means)
+    start = initial_medium(dataset, mcfg)
+    field = MediumField(mcfg.kind, center, half, mcfg.resolution, sigma_unit=1.0 / extent, init=start)
+    return HybridModel(params, extent, cfg.learning_rates, field, mcfg, start)
+
+
+__all__ = ["HybridModel", "MediumConfig", "build_hybrid", "scene_box"]

@@ -1,0 +1,328 @@
+"""The volumetric medium branch: a low-frequency field of extinction, albedo and SGGX microflakes.
+
+The field (SPEC §2) lives on a coarse trilinear grid of raw values over a scene box, with a contraction
+(∞-norm version of mip-NeRF 360's) for everything outside it: box coordinates y = (x − centre) / half,
+n = ‖y‖∞, contracted y' = y for n ≤ 1 and (2 − 1/n) · y / n beyond, so all of space maps into [−2, 2]³
+and the grid's outer half holds the far field. Raw channels per grid node, decoded at a point x:
+
+    fog:    σ_t(x) = σ_unit · exp(r_0:3)          one extinction for the direct signal and the back-scatter
+    water:  σ_D(x) = σ_unit · exp(r_0:3),  σ_B(x) = σ_unit · exp(r_3:6)      (SeaThru: two extinctions)
+    both:   ρ(x) = sigmoid(r_a:a+3),  S(x) = R(q) diag(exp(l)) R(q)ᵀ    (SGGX, SPD by construction)
+
+Extinctions are stored as logs (times a per-scene unit σ_unit) rather than through a softplus: with raw
+grid values and Adam, a learning rate then means a relative change per step whatever the density, so
+the medium neither stalls near zero nor jumps when dense.
+
+Global lighting: ambient radiance L_amb = exp(a), a directional light of radiance E = exp(e) from the unit
+direction ω_l, and the colour of what lies beyond the far bound, bg = sigmoid(b). In-scattered radiance
+toward the camera (ω_o = −d):
+
+    L_s(x, ω_o) = ρ(x) · (L_amb + E · f_p(ω_l → ω_o | S(x)))
+    f_p(ω_i → ω_o) = D(ω_h) / (4 σ(ω_i)),  σ(ω) = sqrt(ωᵀ S ω),  D(m) = 1 / (π sqrt(det S) (mᵀ S⁻¹ m)²)
+
+Along a ray o + u·d, with K intervals [t_k, t_k+1] and the field taken at each interval's midpoint
+(exact for a medium that is constant on each interval):
+
+    τ_D(t_k) = exp(−Σ_{j<k} σ_D,j Δ_j),   τ_B likewise with σ_B
+    S(t_k)   = Σ_{j<k} τ_B(t_j) (1 − exp(−σ_B,j Δ_j)) L_s,j          = ∫_0^{t_k} τ_B σ_B L_s du
+
+so a Gaussian at distance s_i gets τ_i = τ_D(s_i) and (1 − τ_B,i) A_i = S(s_i) (SPEC §1), and a ray that
+hits nothing gets A_∞ = S(far) + τ_B(far) · bg.
+
+The airlight read off the model, Â (the veiling light B_∞ for water), is the isotropic part of the
+in-scattered radiance: Â_c = L_amb,c · Σ_x σ_B,c(x) ρ_c(x) / Σ_x σ_B,c(x) over the grid nodes inside the
+scene box — exactly ρ · L_amb for a homogeneous medium, the A of I = J t + A (1 − t).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+MEDIA = ("fog", "water")
+
+
+def contract(y: Tensor) -> Tensor:  # [P, 3] box coordinates -> [P, 3] in [-2, 2]
+    """∞-norm scene contraction: identity inside the unit box, (2 − 1/n) y/n outside (n = ‖y‖∞)."""
+    n = y.abs().amax(dim=-1, keepdim=True)
+    outside = n > 1
+    n_safe = torch.where(outside, n, torch.ones_like(n))
+    return torch.where(outside, (2 - 1 / n_safe) * (y / n_safe), y)
+
+
+def _unit(v: Tensor, eps: float = 1e-12) -> Tensor:
+    """v / |v| along the last axis (a plain sum of squares: faster than linalg.norm on small rows)."""
+    return v * torch.rsqrt((v * v).sum(-1, keepdim=True).clamp_min(eps * eps))
+
+
+def trilinear(
+    values: Tensor,  # [D0, D1, D2, C] node values, nodes spanning [-1, 1] on each axis (corners aligned)
+    coords: Tensor,  # [P, 3] in [-1, 1] along (axis 0, axis 1, axis 2); clamped to the grid
+) -> Tensor:  # [P, C]
+    """Trilinear interpolation by gathering the 8 corner rows (much faster on the CPU than grid_sample's
+    backward, which scatters one point at a time); differentiable in ``values`` and ``coords``."""
+    dims = values.shape[:3]
+    if min(dims) < 2:
+        raise ValueError(f"trilinear needs at least 2 nodes per axis, got {list(dims)}")
+    channels = values.shape[3]
+    size = torch.tensor(dims, dtype=coords.dtype, device=coords.device)
+    pos = ((coords + 1) * 0.5 * (size - 1)).clamp(min=torch.zeros_like(size), max=size - 1)
+    base = torch.minimum(pos.detach().floor(), size - 2).long()  # [P, 3]
+    frac = pos - base.to(pos.dtype)  # [P, 3] in [0, 1]
+    s1, s2 = dims[1] * dims[2], dims[2]
+    corners = torch.tensor([[d0, d1, d2] for d0 in (0, 1) for d1 in (0, 1) for d2 in (0, 1)],
+                           device=coords.device)  # [8, 3]
+    offsets = corners[:, 0] * s1 + corners[:, 1] * s2 + corners[:, 2]  # [8]
+    index = (base[:, 0] * s1 + base[:, 1] * s2 + base[:, 2])[:, None] + offsets  # [P, 8]
+    # one gather (and so one scatter in backward) for all eight corners
+    gathered = values.reshape(-1, channels).index_select(0, index.reshape(-1)).view(-1, 8, channels)
+    c = corners.to(frac.dtype)
+    weights = (c * frac[:, None, :] + (1 - c) * (1 - frac[:, None, :])).prod(-1)  # [P, 8]
+    return (weights[..., None] * gathered).sum(1)
+
+
+def _rotate_inverse(quats_unit: Tensor, vectors: Tensor) -> Tensor:  # [P, 4], [P, 3] -> Rᵀ v [P, 3]
+    """Rotate by the conjugate quaternion: Rᵀ v = v + 2 u × (u × v − w v), q = (w, u)."""
+    w, u = quats_unit[:, :1], quats_unit[:, 1:]
+    inner = torch.cross(u, vectors, dim=-1) - w * vectors
+    return vectors + 2 * torch.cross(u, inner, dim=-1)
+
+
+def quat_to_rotmat(quats: Tensor) -> Tensor:  # [P, 4] (w, x, y, z), any norm -> [P, 3, 3]
+    q = _unit(quats)
+    w, x, y, z = q.unbind(-1)
+    return torch.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ], dim=-1).reshape(*q.shape[:-1], 3, 3)
+
+
+def sggx_matrix(log_scales: Tensor, quats: Tensor) -> Tensor:  # [P, 3], [P, 4] -> [P, 3, 3]
+    """S = R diag(exp(l)) Rᵀ, symmetric positive definite for any raw values."""
+    rot = quat_to_rotmat(quats)
+    return rot @ torch.diag_embed(torch.exp(log_scales)) @ rot.transpose(-1, -2)
+
+
+def sggx_phase(
+    log_scales: Tensor,  # [P, 3]
+    quats: Tensor,  # [P, 4]
+    omega_in: Tensor,  # [P, 3] or [3], unit, toward the light
+    omega_out: Tensor,  # [P, 3], unit, toward the camera
+) -> Tensor:  # [P]
+    """SGGX specular microflake phase function f_p(ω_i → ω_o) = D(ω_h) / (4 σ(ω_i)) (Heitz et al. 2015).
+
+    Evaluated in the frame of S's eigenvectors: with l = Rᵀω and s = exp(log_scales),
+    σ(ω) = sqrt(Σ s_k l_k²), mᵀ S⁻¹ m = Σ l_k² / s_k, det S = Π s_k. Isotropic S gives 1 / (4π).
+    Where ω_i = −ω_o (ω_h undefined) a fixed direction perpendicular to ω_i stands in for ω_h.
+    """
+    q = _unit(quats)
+    scales = torch.exp(log_scales)
+    omega_in = omega_in.expand_as(omega_out)
+    raw_half = omega_in + omega_out
+    degenerate = (raw_half * raw_half).sum(-1, keepdim=True) < 1e-12
+    if bool(degenerate.any()):  # looking straight into the light: any m ⊥ ω_i is a limit; take one
+        axis = torch.where(omega_in[:, :1].abs() < 0.9, torch.tensor([1.0, 0.0, 0.0], dtype=omega_in.dtype,
+                                                                      device=omega_in.device),
+                           torch.tensor([0.0, 1.0, 0.0], dtype=omega_in.dtype, device=omega_in.device))
+        raw_half = torch.where(degenerate, torch.cross(omega_in, axis, dim=-1), raw_half)
+    half = _unit(raw_half)
+    local_h = _rotate_inverse(q, half)  # Rᵀ m
+    local_i = _rotate_inverse(q, omega_in)
+    quad = (local_h * local_h / scales).sum(-1)
+    proj_area = torch.sqrt((local_i * local_i * scales).sum(-1).clamp_min(1e-20))
+    normal_dist = 1.0 / (math.pi * torch.sqrt(scales.prod(-1)) * quad * quad)
+    return normal_dist / (4.0 * proj_area)
+
+
+@dataclass(frozen=True)
+class MediumPoint:
+    """The decoded field at P points."""
+
+    sigma_direct: Tensor  # [P, 3] extinction of the direct signal (σ_t for fog, σ_D for water)
+    sigma_back: Tensor  # [P, 3] extinction of the back-scatter (the same tensor for fog)
+    albedo: Tensor  # [P, 3] single-scattering albedo ρ in [0, 1]
+    sggx_log_scales: Tensor  # [P, 3]
+    sggx_quats: Tensor  # [P, 4]
+
+
+@dataclass(frozen=True)
+class RayIntegrals:
+    """Medium quantities at the K + 1 nodes of each ray (node 0 is the camera centre)."""
+
+    trans_direct: Tensor  # [R, K+1, 3] τ_D(t_k)
+    trans_back: Tensor  # [R, K+1, 3] τ_B(t_k)
+    scatter: Tensor  # [R, K+1, 3] S(t_k) = ∫_0^{t_k} τ_B σ_B L_s du
+
+
+@dataclass(frozen=True)
+class MediumInit:
+    """Starting values, in image units (from single-image haze-lines or defaults)."""
+
+    airlight: tuple[float, float, float]  # the isotropic in-scatter ρ · L_amb
+    sigma: tuple[float, float, float]  # extinction of the direct signal (world units⁻¹)
+    sigma_back: tuple[float, float, float] | None = None  # water only; None: the same as sigma
+    sun_dir: tuple[float, float, float] = (0.0, 0.0, 1.0)  # toward the light, world frame
+    sun_fraction: float = 0.1  # E starts at this fraction of L_amb
+    albedo: float = 0.5
+    background: tuple[float, float, float] = (0.5, 0.5, 0.5)
+
+
+class MediumField:
+    """Raw grid plus global lights; tensors live in ``params`` (a ParameterDict the optimiser sees)."""
+
+    def __init__(self, kind: str, box_center, box_half, resolution: int, sigma_unit: float, init: MediumInit,
+                 dtype: torch.dtype = torch.float32):
+        if kind not in MEDIA:
+            raise ValueError(f"medium must be one of {MEDIA}, got {kind!r}")
+        if resolution < 2:
+            raise ValueError(f"medium grid resolution must be ≥ 2, got {resolution}")
+        self.kind = kind
+        self.resolution = int(resolution)
+        self.sigma_unit = float(sigma_unit)
+        self.box_center = torch.as_tensor(np.asarray(box_center, np.float64), dtype=dtype)
+        self.box_half = torch.as_tensor(np.asarray(box_half, np.float64), dtype=dtype)
+        n_sigma = 6 if kind == "water" else 3
+        self.channels = n_sigma + 3 + 3 + 4  # σ's, albedo, SGGX log-scales, SGGX quaternion
+        r = self.resolution
+        grid = torch.zeros(r, r, r, self.channels, dtype=torch.float64)  # [x, y, z, channel]
+        sigma = np.maximum(np.asarray(init.sigma, np.float64), 1e-8) / self.sigma_unit
+        grid[..., 0:3] = torch.as_tensor(np.log(sigma))
+        if kind == "water":
+            back = np.maximum(np.asarray(init.sigma_back or init.sigma, np.float64), 1e-8) / self.sigma_unit
+            grid[..., 3:6] = torch.as_tensor(np.log(back))
+        albedo = min(max(float(init.albedo), 1e-4), 1 - 1e-4)
+        grid[..., n_sigma:n_sigma + 3] = math.log(albedo / (1 - albedo))
+        grid[..., n_sigma + 6] = 1.0  # identity quaternion (w = 1): isotropic microflakes
+        ambient = np.maximum(np.asarray(init.airlight, np.float64), 1e-4) / albedo
+        sun = np.asarray(init.sun_dir, np.float64)
+        sun = sun / max(np.linalg.norm(sun), 1e-12)
+        bg = np.clip(np.asarray(init.background, np.float64), 1e-3, 1 - 1e-3)
+        self.params = torch.nn.ParameterDict({
+            "grid": torch.nn.Parameter(grid.to(dtype).contiguous()),  # [R, R, R, C], axes x, y, z of the box
+            "log_ambient": torch.nn.Parameter(torch.as_tensor(np.log(ambient), dtype=dtype)),
+            "log_sun": torch.nn.Parameter(torch.as_tensor(np.log(np.maximum(ambient * init.sun_fraction, 1e-30)),
+                                                         dtype=dtype)),
+            "sun_dir": torch.nn.Parameter(torch.as_tensor(sun, dtype=dtype)),
+            "background_logit": torch.nn.Parameter(torch.as_tensor(np.log(bg / (1 - bg)), dtype=dtype)),
+        })
+
+    # ---- moving and saving ----
+    def to(self, device: torch.device | str, dtype: torch.dtype | None = None) -> "MediumField":
+        for k in list(self.params.keys()):
+            self.params[k] = torch.nn.Parameter(self.params[k].detach().to(device=device, dtype=dtype or self.params[k].dtype))
+        self.box_center = self.box_center.to(device=device, dtype=dtype or self.box_center.dtype)
+        self.box_half = self.box_half.to(device=device, dtype=dtype or self.box_half.dtype)
+        return self
+
+    def state_dict(self) -> dict:
+        return {"params": {k: v.detach().clone() for k, v in self.params.items()},
+                "box_center": self.box_center.clone(), "box_half": self.box_half.clone(),
+                "sigma_unit": self.sigma_unit, "kind": self.kind, "resolution": self.resolution}
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["kind"] != self.kind or int(state["resolution"]) != self.resolution:
+            raise ValueError(f"medium state is {state['kind']}/{state['resolution']}³, this field is "
+                             f"{self.kind}/{self.resolution}³")
+        device = self.params["grid"].device
+        for k, v in state["params"].items():
+            self.params[k] = torch.nn.Parameter(v.to(device).clone().contiguous())
+        self.box_center = state["box_center"].to(device)
+        self.box_half = state["box_half"].to(device)
+        self.sigma_unit = float(state["sigma_unit"])
+
+    # ---- global lights ----
+    @property
+    def ambient(self) -> Tensor:  # [3]
+        return torch.exp(self.params["log_ambient"])
+
+    @property
+    def sun_radiance(self) -> Tensor:  # [3]
+        return torch.exp(self.params["log_sun"])
+
+    @property
+    def sun_direction(self) -> Tensor:  # [3] unit, toward the light
+        d = self.params["sun_dir"]
+        return d / d.norm().clamp_min(1e-12)
+
+    @property
+    def background(self) -> Tensor:  # [3]
+        return torch.sigmoid(self.params["background_logit"])
+
+    # ---- the field ----
+    def grid_coords(self, points: Tensor) -> Tensor:  # [P, 3] world -> [P, 3] in [-1, 1]
+        y = (points - self.box_center) / self.box_half
+        return contract(y) / 2
+
+    def query(self, points: Tensor) -> MediumPoint:  # [P, 3]
+        """Trilinear lookup of the raw grid at world points, decoded (see the module docstring)."""
+        grid = self.params["grid"]
+        return self.decode(trilinear(grid, self.grid_coords(points.to(grid.dtype))))
+
+    def decode(self, raw: Tensor) -> MediumPoint:  # [P, C] raw -> decoded
+        sigma_direct = self.sigma_unit * torch.exp(raw[:, 0:3])
+        off = 3
+        if self.kind == "water":
+            sigma_back = self.sigma_unit * torch.exp(raw[:, 3:6])
+            off = 6
+        else:
+            sigma_back = sigma_direct
+        return MediumPoint(sigma_direct=sigma_direct, sigma_back=sigma_back,
+                           albedo=torch.sigmoid(raw[:, off:off + 3]),
+                           sggx_log_scales=raw[:, off + 3:off + 6], sggx_quats=raw[:, off + 6:off + 10])
+
+    def inscatter(self, point: MediumPoint, omega_out: Tensor) -> Tensor:  # omega_out [P, 3] -> L_s [P, 3]
+        """L_s = ρ (L_amb + E f_p(ω_l → ω_o | S))."""
+        phase = sggx_phase(point.sggx_log_scales, point.sggx_quats, self.sun_direction, omega_out)
+        return point.albedo * (self.ambient + self.sun_radiance * phase[:, None])
+
+    def integrate(
+        self,
+        origins: Tensor,  # [R, 3]
+        dirs: Tensor,  # [R, 3] unit
+        t_nodes: Tensor,  # [R, K+1] increasing distances, t_0 = 0 for integrals from the camera
+    ) -> RayIntegrals:
+        """Transmittances and in-scattered radiance at every node (midpoint rule per interval)."""
+        num_rays, num_nodes = t_nodes.shape
+        mids = 0.5 * (t_nodes[:, 1:] + t_nodes[:, :-1])  # [R, K]
+        delta = (t_nodes[:, 1:] - t_nodes[:, :-1])[..., None]  # [R, K, 1]
+        points = origins[:, None, :] + mids[..., None] * dirs[:, None, :]
+        point = self.query(points.reshape(-1, 3))
+        omega_out = (-dirs)[:, None, :].expand(num_rays, num_nodes - 1, 3).reshape(-1, 3)
+        radiance = self.inscatter(point, omega_out).view(num_rays, num_nodes - 1, 3)
+        sigma_d = point.sigma_direct.view(num_rays, num_nodes - 1, 3)
+        sigma_b = point.sigma_back.view(num_rays, num_nodes - 1, 3)
+        zeros = t_nodes.new_zeros(num_rays, 1, 3)
+        optical_b = torch.cat([zeros, torch.cumsum(sigma_b * delta, dim=1)], dim=1)
+        trans_b = torch.exp(-optical_b)
+        if self.kind == "water":
+            trans_d = torch.exp(-torch.cat([zeros, torch.cumsum(sigma_d * delta, dim=1)], dim=1))
+        else:
+            trans_d = trans_b
+        # 1 − exp(−σΔ) = −expm1(−σΔ), accurate for thin intervals
+        increment = trans_b[:, :-1] * (-torch.expm1(-sigma_b * delta)) * radiance
+        scatter = torch.cat([zeros, torch.cumsum(increment, dim=1)], dim=1)
+        return RayIntegrals(trans_direct=trans_d, trans_back=trans_b, scatter=scatter)
+
+    # ---- what the model reports ----
+    def inner_nodes(self) -> Tensor:  # [M, C] raw values of the nodes inside the scene box
+        r = self.resolution
+        axis = torch.linspace(-2, 2, r, device=self.params["grid"].device)
+        inside = (axis.abs() <= 1 + 1e-6).nonzero().flatten()
+        sub = self.params["grid"][inside][:, inside][:, :, inside]
+        return sub.reshape(-1, self.channels)
+
+    def airlight(self) -> Tensor:  # [3]
+        """Â_c = L_amb,c · Σ σ_B,c ρ_c / Σ σ_B,c over the nodes inside the box (module docstring)."""
+        point = self.decode(self.inner_nodes())
+        weights = point.sigma_back
+        return self.ambient * (weights * point.albedo).sum(0) / weights.sum(0).clamp_min(1e-20)
+
+    def mean_sigma(self) -> tuple[Tensor, Tensor]:  # ([3], [3]) mean σ_D and σ_B inside the box
+        point = self.decode(self.inner_nodes())
+        return point.sigma_direct.mean(0), point.sigma_back.mean(0)
+
