@@ -1,7 +1,13 @@
-"""Training speed (and, with --quality, the clear-scene quality bar) of `scatter-recon train --model 3dgs`.
+"""Training speed (and, with --quality, the clear-scene quality bar) of `scatter-recon train`.
 
     .venv/bin/python benchmarks/bench_train.py [--scene sample_data/fog] [--steps 300] [--threads 2]
+    .venv/bin/python benchmarks/bench_train.py --model hybrid [--steps 300]
     .venv/bin/python benchmarks/bench_train.py --quality [--quality-steps 1500]
+
+--model hybrid: 3dgs and hybrid are trained one after the other on the same imported scene, each in a
+fresh process (so that each reports its own peak RSS), and the line gives both rates and
+``step_time_ratio`` = hybrid's seconds per step ÷ 3dgs's (the goal: ≤ 1.5 on the CPU) and hybrid's peak
+RSS (the goal: < 1.5 GB).
 
 Speed: the scene is imported (calibrate --colmap, seed) into a temporary workspace, trained for --steps
 with the default schedule for that many steps, and iterations/s are measured over the logged steps
@@ -56,12 +62,13 @@ def raster_reference(work: Path, backend: str, reps: int = 20) -> float:
     return reps / (time.perf_counter() - t0)
 
 
-def train(work: Path, steps: int, backend: str, threads: int, eval_every: int = 0) -> tuple[dict, list[dict], float]:
+def train(work: Path, steps: int, backend: str, threads: int, eval_every: int = 0,
+          model: str = "3dgs") -> tuple[dict, list[dict], float]:
     from pipelines.train import TrainConfig, run
 
     t0 = time.perf_counter()
-    run_dir = run(TrainConfig(work=work, max_steps=steps, backend=backend, num_threads=threads, eval_every=eval_every,
-                              checkpoint_every=max(steps, 1), log_every=10))
+    run_dir = run(TrainConfig(work=work, model=model, max_steps=steps, backend=backend, num_threads=threads,
+                              eval_every=eval_every, checkpoint_every=max(steps, 1), log_every=10))
     wall = time.perf_counter() - t0
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     return json.loads((run_dir / "manifest.json").read_text()), rows, wall
@@ -80,6 +87,35 @@ def speed(args) -> dict:
                 "ratio_train_to_raster": round(its / reference, 3),
                 "num_gaussians_start": rows[0]["num_gaussians"], "num_gaussians_end": rows[-1]["num_gaussians"],
                 "test_psnr": round(manifest["result"]["test_psnr"], 3), "wall_s": round(wall, 1)}
+
+
+def one_model(args) -> dict:
+    """Train ``args.single`` on the already imported ``args.work``; rate over the logged steps, peak RSS."""
+    import resource
+
+    manifest, rows, wall = train(args.work, args.steps, args.backend, args.threads, model=args.single)
+    first, last = rows[0], rows[-2]
+    its = (last["step"] - first["step"]) / (last["elapsed_s"] - first["elapsed_s"])
+    return {"model": args.single, "iters_per_s": round(its, 2), "wall_s": round(wall, 1),
+            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+            "num_gaussians_end": rows[-1]["num_gaussians"], "test_psnr": round(manifest["result"]["test_psnr"], 3)}
+
+
+def compare_models(args) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        work = import_scene(args.scene.resolve(), Path(tmp) / "work")
+        results = {}
+        for model in ("3dgs", args.model):
+            out = subprocess.run([sys.executable, __file__, "--single", model, "--work", str(work), "--steps",
+                                  str(args.steps), "--threads", str(args.threads), "--backend", args.backend],
+                                 check=True, capture_output=True, text=True)
+            results[model] = json.loads(out.stdout.strip().splitlines()[-1])
+    ref, new = results["3dgs"], results[args.model]
+    return {"bench": "train_speed_models", "scene": str(args.scene), "backend": args.backend, "threads": args.threads,
+            "steps": args.steps, "models": results,
+            "step_time_ratio": round(ref["iters_per_s"] / new["iters_per_s"], 3),
+            "goal_step_time_ratio": 1.5, f"{args.model}_peak_rss_mb": new["peak_rss_mb"], "goal_peak_rss_mb": 1536,
+            "passes": bool(ref["iters_per_s"] / new["iters_per_s"] <= 1.5 and new["peak_rss_mb"] < 1536)}
 
 
 def quality(args) -> dict:
@@ -105,11 +141,22 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--backend", default="cpu")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--model", default="3dgs", help="hybrid: time hybrid against 3dgs in the same run")
+    parser.add_argument("--single", default=None, help=argparse.SUPPRESS)  # internal: one model, one process
+    parser.add_argument("--work", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--quality", action="store_true", help="run the clear-scene quality bar instead")
     parser.add_argument("--quality-steps", type=int, default=1500)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    print(json.dumps(quality(args) if args.quality else speed(args)), flush=True)
+    if args.single:
+        result = one_model(args)
+    elif args.quality:
+        result = quality(args)
+    elif args.model != "3dgs":
+        result = compare_models(args)
+    else:
+        result = speed(args)
+    print(json.dumps(result), flush=True)
 
 
 if __name__ == "__main__":

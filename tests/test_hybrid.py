@@ -1,0 +1,162 @@
+"""`train --model hybrid`: the shared loop with a medium (issue #7), on the tiny scene of test_train,
+seen through a synthetic homogeneous fog so that the medium has something to explain."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pipelines.common.checkpoint import latest_checkpoint, load_checkpoint
+from pipelines.common.errors import UserError
+
+from .test_train import BACKEND, CLI, REPO, _copy_scene, _env, make_workspace
+
+FOG_SIGMA = 0.12
+FOG_AIRLIGHT = np.array([0.7, 0.72, 0.76])
+
+
+@pytest.fixture(scope="module")
+def foggy_scene(tmp_path_factory) -> Path:
+    """test_train's scene, its images re-rendered with a homogeneous fog: I = J t + A (1 − t), t = e^{−σ z}."""
+    import cv2
+
+    from pipelines.model.registry import camera_from_view
+    from pipelines.raster import GaussianParams, rasterize
+    from pipelines.scene.dataset import load_dataset
+
+    work = make_workspace(tmp_path_factory.mktemp("fog"))
+    rng = np.random.default_rng(0)  # the same draws as make_workspace's scene
+    means = rng.uniform(-0.8, 0.8, (200, 3))
+    colours = rng.uniform(0.1, 0.9, (200, 3))
+    gt = GaussianParams(
+        means=torch.tensor(means, dtype=torch.float32),
+        quats=torch.tensor(rng.standard_normal((200, 4)), dtype=torch.float32),
+        scales=torch.tensor(rng.uniform(0.04, 0.12, (200, 3)), dtype=torch.float32),
+        opacities=torch.full((200,), 0.8))
+    dataset = load_dataset(work / "calibrate")
+    for view in dataset.views:
+        cam = camera_from_view(view)
+        dist = torch.tensor(np.linalg.norm(means - view.center, axis=1), dtype=torch.float32)[:, None]
+        tau = torch.exp(-FOG_SIGMA * dist)
+        airlight = torch.tensor(FOG_AIRLIGHT, dtype=torch.float32)
+        with torch.no_grad():
+            out = rasterize(gt, cam, tau * torch.tensor(colours, dtype=torch.float32) + (1 - tau) * airlight,
+                            backend=BACKEND)
+            rgb = out.colors + (1 - out.alpha) * airlight
+        image = (rgb.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+        cv2.imwrite(str(work / "calibrate" / "images" / view.name), image[:, :, ::-1])
+    return work
+
+
+def _cfg(work: Path, **kw):
+    from pipelines.model.hybrid import MediumConfig
+    from pipelines.model.strategy import DensifyConfig
+    from pipelines.train import TrainConfig
+
+    kw.setdefault("densify", DensifyConfig(refine_start=5, refine_stop=40, refine_every=10, reset_every=25))
+    kw.setdefault("medium", MediumConfig(resolution=8, samples=16))
+    base = dict(work=work, model="hybrid", max_steps=30, checkpoint_every=10, eval_every=15, log_every=5,
+                sh_degree_interval=10, backend=BACKEND)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _final(run_dir: Path) -> dict:
+    return load_checkpoint(latest_checkpoint(run_dir / "ckpts"))["model"]
+
+
+def _assert_same(a: dict, b: dict) -> None:
+    for name, value in a["gaussians"].items():
+        assert torch.equal(b["gaussians"][name], value), name
+    for name, value in a["medium"]["params"].items():
+        assert torch.equal(b["medium"]["params"][name], value), name
+
+
+def test_hybrid_writes_medium_record_metrics_and_checkpoint(foggy_scene, tmp_path):
+    from pipelines.train import run
+
+    work = _copy_scene(foggy_scene, tmp_path)
+    run_dir = run(_cfg(work))
+    assert run_dir == work / "train" / "hybrid"
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    assert manifest["status"] == "done"
+    medium_cfg = manifest["config"]["medium"]
+    assert medium_cfg["kind"] == "fog" and medium_cfg["tv_weight"] > 0 and medium_cfg["lr"] == 5e-4
+    assert manifest["outputs"]["medium"] == "medium.json"
+    info = json.loads((run_dir / "medium.json").read_text())
+    assert info["medium"] == "fog" and len(info["airlight"]) == 3
+    assert all(0 < a <= 1.5 for a in info["airlight"])
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    for row in rows:
+        assert len(row["airlight"]) == 3 and 0 < row["mean_transmission"] <= 1
+        assert row["loss_medium_tv"] >= 0 and row["loss"] >= row["loss_photo"]
+    assert rows[-1]["test_psnr"] is not None
+    ckpt = load_checkpoint(latest_checkpoint(run_dir / "ckpts"))
+    assert ckpt["model_name"] == "hybrid"
+    assert set(ckpt["model"]["medium"]["params"]) == {"grid", "log_ambient", "log_sun", "sun_dir", "background_logit"}
+    names = [g["name"] for g in ckpt["optimizer"]["param_groups"]]
+    assert "medium_grid" in names and "medium_lights" in names
+
+
+def test_medium_learns_and_is_not_a_constant(foggy_scene, tmp_path):
+    """The medium's parameters move under the photometric loss (its gradient reaches them)."""
+    from pipelines.train import run
+
+    work = _copy_scene(foggy_scene, tmp_path)
+    run_dir = run(_cfg(work, checkpoint_every=1, keep_checkpoints=0, max_steps=12))
+    first = load_checkpoint(run_dir / "ckpts" / "step-000000001.pt")["model"]["medium"]["params"]
+    last = _final(run_dir)["medium"]["params"]
+    assert float((first["grid"] - last["grid"]).abs().max()) > 1e-4
+    assert float((first["log_ambient"] - last["log_ambient"]).abs().max()) > 1e-5
+
+
+def test_hybrid_nan_stop_then_resume_equals_uninterrupted(foggy_scene, tmp_path):
+    from pipelines.train import run
+
+    work = _copy_scene(foggy_scene, tmp_path)
+    with pytest.raises(UserError, match=r"non-finite loss at step 25; last good checkpoint .*step-000000020\.pt"):
+        run(_cfg(work, fail_at_step=25))
+    run(_cfg(work, resume=True))
+    reference = run(_cfg(work, run_name="ref"))
+    _assert_same(_final(reference), _final(work / "train" / "hybrid"))
+    strip = lambda p: [{k: v for k, v in json.loads(l).items() if k != "elapsed_s"} for l in p.read_text().splitlines()]
+    assert strip(reference / "metrics.jsonl") == strip(work / "train" / "hybrid" / "metrics.jsonl")
+
+
+def test_water_medium_and_exact_evaluation_train(foggy_scene, tmp_path):
+    from pipelines.model.hybrid import MediumConfig
+    from pipelines.train import run
+
+    work = _copy_scene(foggy_scene, tmp_path)
+    run_dir = run(_cfg(work, max_steps=10, medium=MediumConfig(kind="water", resolution=6, samples=8,
+                                                                 evaluation="gaussian")))
+    info = json.loads((run_dir / "medium.json").read_text())
+    assert info["medium"] == "water" and info["init"]["sigma_back"] is not None
+    assert _final(run_dir)["medium"]["params"]["grid"].shape[-1] == 16  # σ_D, σ_B, ρ, SGGX
+
+
+def test_medium_options_are_refused_for_3dgs(foggy_scene, tmp_path):
+    from pipelines.model.hybrid import MediumConfig
+    from pipelines.train import run
+
+    with pytest.raises(UserError, match="has no medium"):
+        run(_cfg(_copy_scene(foggy_scene, tmp_path), model="3dgs", medium=MediumConfig()))
+    with pytest.raises(UserError, match="--medium-eval"):
+        run(_cfg(_copy_scene(foggy_scene, tmp_path / "b"), medium=MediumConfig(evaluation="nope")))
+
+
+def test_cli_trains_hybrid_water_and_rejects_medium_for_3dgs(foggy_scene, tmp_path):
+    work = _copy_scene(foggy_scene, tmp_path)
+    base = [*CLI, "train", str(work), "--max-steps", "6", "--eval-every", "0", "--backend", BACKEND,
+            "--num-threads", "1", "--medium-grid", "6", "--medium-samples", "8"]
+    done = subprocess.run([*base, "--model", "hybrid", "--medium", "water"], env=_env(), capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert json.loads((work / "train" / "hybrid" / "medium.json").read_text())["medium"] == "water"
+    bad = subprocess.run([*base, "--model", "3dgs"], env=_env(), capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "has no medium" in bad.stderr and "Traceback" not in bad.stderr
