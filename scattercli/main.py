@@ -10,7 +10,7 @@ import click
 from pipelines import __version__
 
 # Each name is a module in scattercli.commands exposing a click command called ``command``.
-COMMANDS = ("calibrate", "seed", "synth", "train")
+COMMANDS = ("calibrate", "seed", "synth", "train", "dehaze")
 
 
 class ScatterGroup(click.Group):
@@ -65,6 +65,7 @@ def cli(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
     Stages (each writes WORK/<stage>/manifest.json and is skipped when up to date):
       calibrate  camera poses from photos (pycolmap) or an existing COLMAP model
       seed       cleaned SfM point cloud and initial Gaussians (open3d)
+      dehaze     single-image haze-lines: airlight, transmission and restored photos
 
     \b
     Example:

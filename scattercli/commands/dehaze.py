@@ -1,0 +1,38 @@
+"""`scatter-recon dehaze`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from ..options import force_opt
+
+
+@click.command("dehaze")
+@click.argument("images", type=click.Path(path_type=Path), metavar="IMAGES")
+@click.option("-o", "--output", "out", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Output folder (restored/, transmission/, airlight.json, manifest.json).")
+@click.option("--medium", type=click.Choice(["fog", "water"]), default="fog", show_default=True,
+              help="fog: one transmission for all channels; water: per-channel, t_c = t_B^(β_c/β_B).")
+@click.option("--t-min", type=float, default=0.1, show_default=True,
+              help="Lowest transmission allowed (keeps the restoration from amplifying noise).")
+@click.option("--skip-bad", is_flag=True, help="Skip unreadable images with a warning instead of failing.")
+@force_opt
+def command(images: Path, out: Path, medium: str, t_min: float, skip_bad: bool, force: bool) -> None:
+    """Single-image haze-lines on every photo in IMAGES (a folder, or one photo), written to OUT.
+
+    Per photo: the airlight (Berman et al., ICCP 2017; water: the veiling light), the transmission
+    (non-local haze-lines, CVPR 2016; water: TPAMI 2020 with the attenuation ratios chosen by a
+    grey-world test) and the restored image J = (I − A(1 − t)) / t. Writes OUT/restored/<name>.png,
+    OUT/transmission/<name>.npy (float32 H×W×3) and .png, OUT/airlight.json.
+
+    \b
+    Examples:
+      scatter-recon dehaze sample_data/fog/images -o work/dehaze-fog
+      scatter-recon dehaze photos/ -o out/ --medium water --skip-bad
+      scatter-recon dehaze photos/IMG_0042.jpg -o out/ --t-min 0.2
+    """
+    from pipelines.dehaze import DehazeConfig, run
+
+    run(DehazeConfig(images=images, out=out, medium=medium, t_min=t_min, skip_bad=skip_bad, force=force))
