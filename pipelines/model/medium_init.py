@@ -2,8 +2,8 @@
 
 For ``init_views`` training views spread evenly over the split (shrunk to at most 320 pixels wide):
 
-- airlight A_v by haze-lines Hough voting (Berman et al., ICCP 2017); the start value is the per-channel
-  median over the views;
+- airlight A_v by haze-lines Hough voting (Berman et al., ICCP 2017), for water the veiling light of the
+  open-water region (TPAMI 2020); the start value is the per-channel median over the views;
 - transmission t_v(p) by haze-lines (CVPR 2016; the per-channel underwater variant, TPAMI 2020, for
   water) with A fixed to that median, read at the pixels where the SfM tracks see their 3-D points;
   with d the distance from the camera to the point, each observation gives σ = −ln t / d, and the start
@@ -73,7 +73,8 @@ def initial_medium(dataset, cfg) -> MediumInit:
                           background=tuple(float(a) for a in np.clip(airlight, 0.01, 0.99)))
     from ..hazelines import estimate_airlight, estimate_transmission
 
-    airlight = np.median(np.array([estimate_airlight(im) for im, _ in shrunk.values()]), axis=0)
+    # water: the veiling light of the open-water region (TPAMI 2020); fog: Hough voting (ICCP 2017)
+    airlight = np.median(np.array([estimate_airlight(im, medium=cfg.kind) for im, _ in shrunk.values()]), axis=0)
     airlight = np.clip(airlight, 0.01, 1.0)
     samples: list[np.ndarray] = []
     by_view: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {i: [] for i in picks}

@@ -50,6 +50,8 @@ def _model_names() -> list[str]:
 @click.option("--medium-samples", type=int, default=None, help="Quadrature intervals per ray [32].")
 @click.option("--medium-eval", type=click.Choice(["frustum", "gaussian"]), default=None,
               help="Medium per view on a coarse frustum lattice, or K samples to every Gaussian [frustum].")
+@click.option("--medium-far", type=float, default=None,
+              help="Far bound of the medium, in scene extents (rays that hit nothing end there) [10].")
 @click.option("--medium-lr", type=float, default=None, help="Medium learning rate, decayed 10× over the run [5e-4].")
 @click.option("--medium-tv", type=float, default=None, help="Weight of the medium's total-variation prior [1e-3].")
 @click.option("--medium-init", type=click.Choice(["hazelines", "default"]), default=None,
@@ -61,7 +63,7 @@ def command(work: Path, model: str, run_name: str | None, max_steps: int, seed: 
             downscale: int, checkpoint_every: int, eval_every: int, log_every: int, sh_degree_interval: int,
             densify: bool, refine_start, refine_stop, refine_every, reset_every, grad_threshold, prune_opacity,
             max_gaussians, learn_background: bool, medium_kind, medium_grid, medium_samples, medium_eval,
-            medium_lr, medium_tv, medium_init, resume: bool, num_threads, force: bool) -> None:
+            medium_far, medium_lr, medium_tv, medium_init, resume: bool, num_threads, force: bool) -> None:
     """Train a model on WORK (needs finished `calibrate` and `seed`); outputs in WORK/train/NAME/.
 
     Step-counted density-control knobs default to the 3DGS schedule (tuned for 30k steps) compressed in
@@ -94,7 +96,7 @@ def command(work: Path, model: str, run_name: str | None, max_steps: int, seed: 
     except ValueError as exc:
         raise UserError(str(exc)) from None
     medium_opts = {"kind": medium_kind, "resolution": medium_grid, "samples": medium_samples,
-                   "evaluation": medium_eval, "lr": medium_lr, "tv_weight": medium_tv, "init": medium_init}
+                   "evaluation": medium_eval, "far_factor": medium_far, "lr": medium_lr, "tv_weight": medium_tv, "init": medium_init}
     given = {k: v for k, v in medium_opts.items() if v is not None}
     if "lr" in given:
         given["lr_final"] = given["lr"] / 10
