@@ -2,7 +2,9 @@
 
 `ground_truth_scores` renders the test views of a run with every component and compares them with a
 synthetic scene's ground truth: the clean render Ĵ against gt/clean (whole image; a model without a
-medium is scored with its plain render, which is its only picture of the scene), depth AbsRel over the
+medium is scored with its plain render, which is its only picture of the scene) and, as a diagnostic,
+over the pixels whose true depth is finite (the surfaces: the clean colour of the sky is not observable
+through a thick medium, and dominates the whole-image score underwater), depth AbsRel over the
 pixels where the truth is finite and the render hit something, and the airlight error ‖Â − A‖₂ for
 models that report an airlight (``medium.json``).
 """
@@ -26,7 +28,7 @@ def ground_truth_scores(model, dataset, gt_dir: Path, indices: list[int], *, sh_
     from .metrics import psnr
 
     device = next(iter(model.gaussians.values())).device
-    clean_psnrs, absrels, fractions, test_psnrs = [], [], [], []
+    clean_psnrs, surface_psnrs, absrels, fractions, test_psnrs = [], [], [], [], []
     for i in indices:
         view = dataset.views[i]
         render = model.render(camera_from_view(view, device), sh_degree=sh_degree, backend=backend, components=True)
@@ -36,6 +38,9 @@ def ground_truth_scores(model, dataset, gt_dir: Path, indices: list[int], *, sh_
         if clean is not None:
             clean_psnrs.append(psnr_np(render.clean.clamp(0, 1).cpu().numpy(), clean))
         depth = read_gt_depth(gt_dir, view.name)
+        if clean is not None and depth is not None and np.isfinite(depth).any():
+            surfaces = np.isfinite(depth)
+            surface_psnrs.append(psnr_np(render.clean.clamp(0, 1).cpu().numpy()[surfaces], clean[surfaces]))
         if depth is not None:
             hit = render.depth[..., 0].cpu().numpy() > 0
             absrel, fraction = depth_absrel(render.depth[..., 0].cpu().numpy(), depth, hit)
@@ -45,6 +50,7 @@ def ground_truth_scores(model, dataset, gt_dir: Path, indices: list[int], *, sh_
     scores: dict[str, Any] = {
         "test_psnr": float(np.mean(test_psnrs)) if test_psnrs else None,
         "gt_clean_psnr": float(np.mean(clean_psnrs)) if clean_psnrs else None,
+        "gt_clean_psnr_surfaces": float(np.mean(surface_psnrs)) if surface_psnrs else None,
         "gt_depth_absrel": float(np.mean(absrels)) if absrels else None,
         "gt_depth_fraction": float(np.mean(fractions)) if fractions else None,
         "views": len(indices),
