@@ -1,4 +1,4 @@
-# make demo   set up .venv and run the main job on the bundled fog sample: calibrate, seed, train
+# make demo   set up .venv and run the main job on the bundled fog sample: calibrate, seed, train hybrid
 # make test   set up .venv and run the test suite (what .ci/run calls)
 # make bench  run the benchmarks (one JSON line each)
 
@@ -33,11 +33,12 @@ $(STAMP): pyproject.toml constraints.txt
 	@touch $(STAMP)
 
 DEMO_STEPS ?= 2000
+DEMO_MEDIUM ?= fog
 
 demo: setup
 	$(BIN)/scatter-recon calibrate $(DEMO_SCENE)/images -o $(DEMO_WORK)
 	$(BIN)/scatter-recon seed $(DEMO_WORK)
-	$(BIN)/scatter-recon train $(DEMO_WORK) --model 3dgs --max-steps $(DEMO_STEPS) --eval-every 500
+	$(BIN)/scatter-recon train $(DEMO_WORK) --model hybrid --medium $(DEMO_MEDIUM) --max-steps $(DEMO_STEPS) --eval-every 500
 
 test: setup
 	$(BIN)/python -m pytest -q -p no:cacheprovider tests

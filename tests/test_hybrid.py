@@ -98,7 +98,8 @@ def test_hybrid_writes_medium_record_metrics_and_checkpoint(foggy_scene, tmp_pat
     assert rows[-1]["test_psnr"] is not None
     ckpt = load_checkpoint(latest_checkpoint(run_dir / "ckpts"))
     assert ckpt["model_name"] == "hybrid"
-    assert set(ckpt["model"]["medium"]["params"]) == {"grid", "log_ambient", "log_sun", "sun_dir", "background_logit"}
+    assert set(ckpt["model"]["medium"]["params"]) == {"grid", "log_sigma_scale", "log_ambient", "log_sun", "sun_dir",
+                                                      "background_logit"}
     names = [g["name"] for g in ckpt["optimizer"]["param_groups"]]
     assert "medium_grid" in names and "medium_lights" in names
 

@@ -180,11 +180,11 @@ def test_water_keeps_direct_and_backscatter_extinction_apart():
 @pytest.mark.parametrize("evaluation", ["gaussian", "frustum"])
 @pytest.mark.parametrize("kind", ["fog", "water"])
 def test_medium_gradients_match_finite_differences(kind, evaluation):
-    """σ, ρ, S (grid channels) and the lights (ambient, sun radiance and direction, far colour)."""
+    """σ, ρ, S (grid channels), the global extinction scale and the lights (ambient, sun, far colour)."""
     field = _field(kind, resolution=4, seed=11, sun=True)
     cam = _camera(width=16, height=12, dtype=torch.float64)
     params, _ = _gaussians(n=8, dtype=torch.float64)
-    names = ["grid", "log_ambient", "log_sun", "sun_dir", "background_logit"]
+    names = ["grid", "log_sigma_scale", "log_ambient", "log_sun", "sun_dir", "background_logit"]
     weights = torch.rand(8, 6, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
 
     def loss(*tensors):

@@ -47,8 +47,12 @@ class MediumConfig:
     cell_px: float = 16.0  # frustum lattice spacing in pixels
     max_rays: int = 32  # at most this many lattice rays per image axis
     far_factor: float = 10.0  # far bound = far_factor × scene extent
-    lr: float = 5e-4  # Adam, on the raw grid and the lights (SPEC §5) ...
-    lr_final: float = 5e-5  # ... decayed exponentially to this
+    # Adam on the raw grid and the lights (SPEC §5). Measured on sample_data/fog: 10× this (5e-3) lets the
+    # Gaussians take the fog back and the medium fade (airlight 0.63 against 0.72-0.80, no clean gain).
+    lr: float = 5e-4
+    lr_final: float = 5e-5  # the rate decays exponentially to this over the run
+    scale_lr: float = 1e-2  # the global extinction log-scale (the level of the whole medium) ...
+    scale_lr_final: float = 1e-3  # ... decayed to this
     tv_weight: float = 1e-3  # total-variation prior on the raw grid
     init: str = "hazelines"  # starting airlight and extinction: single-image haze-lines, or "default"
     init_views: int = 8  # views the haze-lines initialisation looks at
@@ -63,7 +67,7 @@ class MediumConfig:
         for name in ("resolution", "samples", "max_rays", "init_views"):
             if getattr(self, name) < 2:
                 raise ValueError(f"medium {name} must be at least 2, got {getattr(self, name)}")
-        for name in ("cell_px", "far_factor", "lr", "lr_final"):
+        for name in ("cell_px", "far_factor", "lr", "lr_final", "scale_lr", "scale_lr_final"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"medium {name} must be positive, got {getattr(self, name)}")
         if self.tv_weight < 0:
@@ -132,6 +136,8 @@ class HybridModel(GaussianSplatModel):
         cfg = self.config
         p = self.medium.params
         groups.append({"name": "medium_grid", "params": [p["grid"]], "lr": cfg.lr, "lr_final": cfg.lr_final})
+        groups.append({"name": "medium_scale", "params": [p["log_sigma_scale"]], "lr": cfg.scale_lr,
+                       "lr_final": cfg.scale_lr_final})
         groups.append({"name": "medium_lights", "params": [p["log_ambient"], p["log_sun"], p["sun_dir"],
                                                            p["background_logit"]],
                        "lr": cfg.lr, "lr_final": cfg.lr_final})

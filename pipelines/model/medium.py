@@ -5,13 +5,15 @@ The field (SPEC §2) lives on a coarse trilinear grid of raw values over a scene
 n = ‖y‖∞, contracted y' = y for n ≤ 1 and (2 − 1/n) · y / n beyond, so all of space maps into [−2, 2]³
 and the grid's outer half holds the far field. Raw channels per grid node, decoded at a point x:
 
-    fog:    σ_t(x) = σ_unit · exp(r_0:3)          one extinction for the direct signal and the back-scatter
-    water:  σ_D(x) = σ_unit · exp(r_0:3),  σ_B(x) = σ_unit · exp(r_3:6)      (SeaThru: two extinctions)
+    fog:    σ_t(x) = σ_unit · exp(r_0:3 + s_0:3)     one extinction for the direct signal and the back-scatter
+    water:  σ_D(x) = σ_unit · exp(r_0:3 + s_0:3),  σ_B(x) = σ_unit · exp(r_3:6 + s_3:6)   (SeaThru: two)
     both:   ρ(x) = sigmoid(r_a:a+3),  S(x) = R(q) diag(exp(l)) R(q)ᵀ    (SGGX, SPD by construction)
 
 Extinctions are stored as logs (times a per-scene unit σ_unit) rather than through a softplus: with raw
 grid values and Adam, a learning rate then means a relative change per step whatever the density, so
-the medium neither stalls near zero nor jumps when dense.
+the medium neither stalls near zero nor jumps when dense. s is one global log-scale per extinction
+channel: it moves the level of the whole medium (its own, faster learning rate: one number per channel
+cannot carry scene detail), while the grid, at the slow rate of SPEC §5, shapes it.
 
 Global lighting: ambient radiance L_amb = exp(a), a directional light of radiance E = exp(e) from the unit
 direction ω_l, and the colour of what lies beyond the far bound, bg = sigmoid(b). In-scattered radiance
@@ -227,6 +229,8 @@ class MediumField:
         bg = np.clip(np.asarray(init.background, np.float64), 1e-3, 1 - 1e-3)
         self.params = torch.nn.ParameterDict({
             "grid": torch.nn.Parameter(grid.to(dtype).contiguous()),  # [R, R, R, C], axes x, y, z of the box
+            # one log-scale per extinction channel over the whole field (fog: σ_t; water: σ_D then σ_B)
+            "log_sigma_scale": torch.nn.Parameter(torch.zeros(n_sigma, dtype=dtype)),
             "log_ambient": torch.nn.Parameter(torch.as_tensor(np.log(ambient), dtype=dtype)),
             "log_sun": torch.nn.Parameter(torch.as_tensor(np.log(np.maximum(ambient * init.sun_fraction, 1e-30)),
                                                          dtype=dtype)),
@@ -287,10 +291,11 @@ class MediumField:
         return self.decode(trilinear(grid, self.grid_coords(points.to(grid.dtype))))
 
     def decode(self, raw: Tensor) -> MediumPoint:  # [P, C] raw -> decoded
-        sigma_direct = self.sigma_unit * torch.exp(raw[:, 0:3])
+        scale = self.params["log_sigma_scale"]
+        sigma_direct = self.sigma_unit * torch.exp(raw[:, 0:3] + scale[0:3])
         off = 3
         if self.kind == "water":
-            sigma_back = self.sigma_unit * torch.exp(raw[:, 3:6])
+            sigma_back = self.sigma_unit * torch.exp(raw[:, 3:6] + scale[3:6])
             off = 6
         else:
             sigma_back = sigma_direct
