@@ -161,3 +161,25 @@ def test_cli_trains_hybrid_water_and_rejects_medium_for_3dgs(foggy_scene, tmp_pa
     assert json.loads((work / "train" / "hybrid" / "medium.json").read_text())["medium"] == "water"
     bad = subprocess.run([*base, "--model", "3dgs"], env=_env(), capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "has no medium" in bad.stderr and "Traceback" not in bad.stderr
+
+
+@pytest.fixture(scope="module")
+def clear_scene(tmp_path_factory) -> Path:
+    return make_workspace(tmp_path_factory.mktemp("clear"))
+
+
+def test_medium_thins_out_in_clear_air_and_stays_in_fog(clear_scene, foggy_scene, tmp_path):
+    """Same scene, same start (no SfM points here, so σ starts at the default): the learned extinction
+    level falls by a third in clear air, and less in the fog. Measured: clear 0.030 → 0.020, fog
+    0.030 → 0.026 (the true fog is 0.12: 150 steps on 48×64 images move the level only so far)."""
+    from pipelines.train import run
+
+    levels = {}
+    for name, scene in (("clear", clear_scene), ("fog", foggy_scene)):
+        work = _copy_scene(scene, tmp_path / name)
+        run_dir = run(_cfg(work, max_steps=150, checkpoint_every=150, eval_every=0, log_every=50))
+        info = json.loads((run_dir / "medium.json").read_text())
+        levels[name] = (float(np.mean(info["init"]["sigma"])), float(np.mean(info["mean_sigma_direct"])))
+    (clear_start, clear_end), (fog_start, fog_end) = levels["clear"], levels["fog"]
+    assert clear_end < 0.7 * clear_start, levels
+    assert fog_end > 1.2 * clear_end, levels
