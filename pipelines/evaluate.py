@@ -24,7 +24,6 @@ from .model.registry import camera_from_view
 @torch.no_grad()
 def ground_truth_scores(model, dataset, gt_dir: Path, indices: list[int], *, sh_degree: int,
                         backend: str = "auto") -> dict[str, Any]:
-    from .losses import ssim
     from .metrics import psnr
 
     device = next(iter(model.gaussians.values())).device

@@ -14,7 +14,7 @@ import torch
 from pipelines.common.checkpoint import latest_checkpoint, load_checkpoint
 from pipelines.common.errors import UserError
 
-from .test_train import BACKEND, CLI, REPO, _copy_scene, _env, make_workspace
+from .test_train import BACKEND, CLI, _copy_scene, _env, make_workspace
 
 FOG_SIGMA = 0.12
 FOG_AIRLIGHT = np.array([0.7, 0.72, 0.76])
@@ -180,6 +180,6 @@ def test_medium_thins_out_in_clear_air_and_stays_in_fog(clear_scene, foggy_scene
         run_dir = run(_cfg(work, max_steps=150, checkpoint_every=150, eval_every=0, log_every=50))
         info = json.loads((run_dir / "medium.json").read_text())
         levels[name] = (float(np.mean(info["init"]["sigma"])), float(np.mean(info["mean_sigma_direct"])))
-    (clear_start, clear_end), (fog_start, fog_end) = levels["clear"], levels["fog"]
+    (clear_start, clear_end), (_, fog_end) = levels["clear"], levels["fog"]
     assert clear_end < 0.7 * clear_start, levels
     assert fog_end > 1.2 * clear_end, levels

@@ -12,10 +12,8 @@ from __future__ import annotations
 
 import json
 import subprocess
-from pathlib import Path
 
 import pytest
-import torch
 
 from .test_train import BACKEND, CLI, REPO, _env
 

@@ -61,27 +61,6 @@ def _unit(v: Tensor, eps: float = 1e-12) -> Tensor:
     return v * torch.rsqrt((v * v).sum(-1, keepdim=True).clamp_min(eps * eps))
 
 
-class _GatherCorners(torch.autograd.Function):
-    """out[p] = Σ_k weights[p, k] · flat[index[p, k]]; the backward accumulates with one bincount, which on
-    the CPU is several times faster than the index_add that index_select's own backward uses."""
-
-    @staticmethod
-    def forward(ctx, flat: Tensor, index: Tensor, weights: Tensor) -> Tensor:  # [M, C], [P, 8], [P, 8]
-        ctx.save_for_backward(index, weights)
-        ctx.num_rows = flat.shape[0]
-        gathered = flat.index_select(0, index.reshape(-1)).view(*index.shape, flat.shape[1])
-        return (weights[..., None] * gathered).sum(1)
-
-    @staticmethod
-    def backward(ctx, grad: Tensor):  # [P, C]
-        index, weights = ctx.saved_tensors
-        channels = grad.shape[1]
-        contributions = (weights[..., None] * grad[:, None, :]).reshape(-1)
-        flat_index = (index.reshape(-1, 1) * channels + torch.arange(channels, device=index.device)).reshape(-1)
-        summed = torch.bincount(flat_index, weights=contributions, minlength=ctx.num_rows * channels)
-        return summed.view(ctx.num_rows, channels).to(grad.dtype), None, None
-
-
 def trilinear(
     values: Tensor,  # [D0, D1, D2, C] node values, nodes spanning [-1, 1] on each axis (corners aligned)
     coords: Tensor,  # [P, 3] in [-1, 1] along (axis 0, axis 1, axis 2); clamped to the grid
@@ -103,11 +82,9 @@ def trilinear(
     index = (base[:, 0] * s1 + base[:, 1] * s2 + base[:, 2])[:, None] + offsets  # [P, 8]
     c = corners.to(frac.dtype)
     weights = (c * frac[:, None, :] + (1 - c) * (1 - frac[:, None, :])).prod(-1)  # [P, 8]
-    flat = values.reshape(-1, channels)
-    if coords.requires_grad:  # plain autograd also carries the gradient to the positions
-        gathered = flat.index_select(0, index.reshape(-1)).view(-1, 8, channels)
-        return (weights[..., None] * gathered).sum(1)
-    return _GatherCorners.apply(flat, index, weights)
+    # one gather for all eight corners (so one scatter in backward, not eight)
+    gathered = values.reshape(-1, channels).index_select(0, index.reshape(-1)).view(-1, 8, channels)
+    return (weights[..., None] * gathered).sum(1)
 
 
 def _rotate_inverse(quats_unit: Tensor, vectors: Tensor) -> Tensor:  # [P, 4], [P, 3] -> Rᵀ v [P, 3]
