@@ -1,17 +1,19 @@
-"""Medium separation on the bundled fog sample: `hybrid` against `3dgs`, same poses, steps and seed (#7).
+"""Medium separation on the bundled samples: `hybrid` against `3dgs`, same poses, steps and seed (#7).
 
 A shorter version of `benchmarks/bench_quality.py` (which runs 2000 steps on both sample scenes and
 reports the issue's full bars). What this asserts catches both known failures of medium models: a
 medium that collapses to nothing leaves the clean render as foggy as 3dgs's (no clean-PSNR gain, no
 depth gain); a medium that swallows the scene loses the foggy images' PSNR and the clean image with it.
-The clean-PSNR margin asserted here is smaller than the issue's 8 dB, which this sample does not reach
-(see the README's Results); the margin is what a working medium gains at this step count.
+The clean-PSNR margin asserted here is smaller than the issue's 8 dB, which the whole images of these
+samples do not reach (see the README's Results: the sky of gt/clean is hidden by the medium); under water
+it is asserted over the surfaces, where the truth is observable at all.
 """
 
 from __future__ import annotations
 
 import json
 import subprocess
+from pathlib import Path
 
 import pytest
 
@@ -20,20 +22,19 @@ from .test_train import BACKEND, CLI, REPO, _env
 STEPS = 1000
 
 
-@pytest.fixture(scope="module")
-def fog_runs(tmp_path_factory) -> dict[str, dict]:
+def _train_both(scene: Path, work: Path, medium: str) -> dict[str, dict]:
     from pipelines.evaluate import ground_truth_scores
+    from pipelines.model.hybrid import MediumConfig
     from pipelines.train import TrainConfig, load_run, run, sh_degree_at
 
-    scene = REPO / "sample_data" / "fog"
-    work = tmp_path_factory.mktemp("fogq") / "work"
     for args in (["calibrate", str(scene / "images"), "-o", str(work), "--colmap", str(scene / "sparse" / "0")],
                  ["seed", str(work)]):
         subprocess.run([*CLI, "-q", *args], check=True, env=_env(), timeout=300)
     scores = {}
     for model in ("3dgs", "hybrid"):
+        medium_cfg = MediumConfig(kind=medium) if model == "hybrid" else None
         run_dir = run(TrainConfig(work=work, model=model, max_steps=STEPS, seed=0, backend=BACKEND, eval_every=0,
-                                  checkpoint_every=STEPS))
+                                  checkpoint_every=STEPS, medium=medium_cfg))
         trained, dataset, cfg, step = load_run(run_dir)
         degree = sh_degree_at(step, cfg.sh_degree_interval, cfg.max_sh_degree)
         scores[model] = ground_truth_scores(trained, dataset, scene / "gt", dataset.split("test"),
@@ -42,10 +43,24 @@ def fog_runs(tmp_path_factory) -> dict[str, dict]:
     return scores
 
 
+@pytest.fixture(scope="module")
+def fog_runs(tmp_path_factory) -> dict[str, dict]:
+    return _train_both(REPO / "sample_data" / "fog", tmp_path_factory.mktemp("fogq") / "work", "fog")
+
+
+@pytest.fixture(scope="module")
+def water_runs(tmp_path_factory) -> dict[str, dict]:
+    return _train_both(REPO / "sample_data" / "underwater", tmp_path_factory.mktemp("waterq") / "work", "water")
+
+
+def _summary(runs: dict[str, dict]) -> str:
+    return json.dumps({m: {k: v for k, v in s.items() if k != "run_dir"} for m, s in runs.items()})
+
+
 @pytest.mark.slow
 def test_hybrid_separates_the_fog_that_3dgs_bakes_in(fog_runs):
     ref, hyb = fog_runs["3dgs"], fog_runs["hybrid"]
-    summary = json.dumps({m: {k: v for k, v in s.items() if k != "run_dir"} for m, s in fog_runs.items()})
+    summary = _summary(fog_runs)
     assert hyb["gt_clean_psnr"] >= ref["gt_clean_psnr"] + 2.0, summary
     assert hyb["gt_depth_absrel"] < ref["gt_depth_absrel"], summary
     assert hyb["airlight_err_max"] <= 0.05, summary
@@ -60,3 +75,13 @@ def test_hybrid_medium_record_matches_the_model(fog_runs):
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     # the fog sample's transmission to the surfaces is 0.6-0.9: the medium is neither empty nor opaque
     assert 0.5 < rows[-1]["mean_transmission"] < 0.95, rows[-1]
+
+
+@pytest.mark.slow
+def test_hybrid_water_separates_the_veil_from_the_surfaces(water_runs):
+    ref, hyb = water_runs["3dgs"], water_runs["hybrid"]
+    summary = _summary(water_runs)
+    assert hyb["gt_clean_psnr_surfaces"] >= ref["gt_clean_psnr_surfaces"] + 2.0, summary
+    assert hyb["gt_depth_absrel"] < ref["gt_depth_absrel"], summary
+    assert hyb["airlight_err_max"] <= 0.05, summary  # the veiling light
+    assert hyb["test_psnr"] >= ref["test_psnr"] - 0.5, summary
