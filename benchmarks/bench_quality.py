@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import tempfile
 import time
@@ -24,15 +23,9 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-CLI = [sys.executable, "-m", "scattercli.main", "-q"]
 MEDIUM = {"fog": "fog", "underwater": "water"}
 
-
-def import_scene(scene: Path, work: Path) -> Path:
-    model = scene / "sparse" / "0" if (scene / "sparse" / "0").is_dir() else scene / "sparse"
-    subprocess.run([*CLI, "calibrate", str(scene / "images"), "-o", str(work), "--colmap", str(model)], check=True)
-    subprocess.run([*CLI, "seed", str(work)], check=True)
-    return work
+from bench_train import import_scene  # noqa: E402  (calibrate --colmap + seed, as bench_train imports a scene)
 
 
 def train_and_score(work: Path, scene: Path, model: str, medium: str | None, steps: int, seed: int,

@@ -17,15 +17,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from .metrics.groundtruth import depth_absrel, psnr_np, read_gt_airlight, read_gt_clean, read_gt_depth
+from .metrics import psnr
+from .metrics.groundtruth import depth_absrel, read_gt_airlight, read_gt_clean, read_gt_depth
 from .model.registry import camera_from_view
 
 
 @torch.no_grad()
 def ground_truth_scores(model, dataset, gt_dir: Path, indices: list[int], *, sh_degree: int,
                         backend: str = "auto") -> dict[str, Any]:
-    from .metrics import psnr
-
     device = next(iter(model.gaussians.values())).device
     clean_psnrs, surface_psnrs, absrels, fractions, test_psnrs = [], [], [], [], []
     for i in indices:
@@ -33,16 +32,18 @@ def ground_truth_scores(model, dataset, gt_dir: Path, indices: list[int], *, sh_
         render = model.render(camera_from_view(view, device), sh_degree=sh_degree, backend=backend, components=True)
         image = torch.from_numpy(np.ascontiguousarray(dataset.images[i])).to(device)
         test_psnrs.append(psnr(render.rgb.clamp(0, 1), image))
+        clean_render = render.clean.clamp(0, 1).cpu()
         clean = read_gt_clean(gt_dir, view.name)
         if clean is not None:
-            clean_psnrs.append(psnr_np(render.clean.clamp(0, 1).cpu().numpy(), clean))
+            clean = torch.from_numpy(clean)
+            clean_psnrs.append(psnr(clean_render, clean))
         depth = read_gt_depth(gt_dir, view.name)
         if clean is not None and depth is not None and np.isfinite(depth).any():
-            surfaces = np.isfinite(depth)
-            surface_psnrs.append(psnr_np(render.clean.clamp(0, 1).cpu().numpy()[surfaces], clean[surfaces]))
+            surfaces = torch.from_numpy(np.isfinite(depth))
+            surface_psnrs.append(psnr(clean_render[surfaces], clean[surfaces]))
         if depth is not None:
-            hit = render.depth[..., 0].cpu().numpy() > 0
-            absrel, fraction = depth_absrel(render.depth[..., 0].cpu().numpy(), depth, hit)
+            rendered_depth = render.depth[..., 0].cpu().numpy()
+            absrel, fraction = depth_absrel(rendered_depth, depth, rendered_depth > 0)
             if absrel is not None:
                 absrels.append(absrel)
             fractions.append(fraction)

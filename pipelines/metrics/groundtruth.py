@@ -41,12 +41,6 @@ def read_gt_airlight(gt_dir: Path) -> np.ndarray | None:  # [3]
     return None if value is None else np.asarray(value, np.float64)
 
 
-def psnr_np(pred: np.ndarray, target: np.ndarray) -> float:
-    """PSNR in dB of two images in [0, 1] (inf when identical)."""
-    err = float(np.mean((np.asarray(pred, np.float64) - np.asarray(target, np.float64)) ** 2))
-    return float("inf") if err == 0 else 10.0 * np.log10(1.0 / err)
-
-
 def depth_absrel(pred: np.ndarray, truth: np.ndarray, hit: np.ndarray) -> tuple[float | None, float]:
     """AbsRel = mean |D − D*| / D* over pixels where the true depth is finite and the render hit
     something (``hit``); returns (AbsRel or None when no pixel qualifies, the fraction of the

@@ -218,7 +218,8 @@ class MediumField:
     # ---- moving and saving ----
     def to(self, device: torch.device | str, dtype: torch.dtype | None = None) -> "MediumField":
         for k in list(self.params.keys()):
-            self.params[k] = torch.nn.Parameter(self.params[k].detach().to(device=device, dtype=dtype or self.params[k].dtype))
+            value = self.params[k].detach()
+            self.params[k] = torch.nn.Parameter(value.to(device=device, dtype=dtype or value.dtype))
         self.box_center = self.box_center.to(device=device, dtype=dtype or self.box_center.dtype)
         self.box_half = self.box_half.to(device=device, dtype=dtype or self.box_half.dtype)
         return self

@@ -11,8 +11,8 @@ For ``init_views`` training views spread evenly over the split (shrunk to at mos
 - the directional light starts overhead (opposite to the cameras' mean image-down axis) at a tenth of
   the ambient radiance, the microflakes isotropic, the albedo 0.5, the far colour at the airlight.
 
-Without tracks, or with ``init="default"``, A starts at the per-channel median of the brightest 1 % of
-pixels and σ at 0.1 per scene extent.
+With ``init="default"`` A starts at the per-channel median of the brightest 1 % of pixels and σ at 0.1
+per scene extent; without SfM tracks σ starts there too (A still from haze-lines).
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ import numpy as np
 
 from ..common.console import info
 from .medium import MediumInit
+from .registry import scene_extent
 
 MAX_INIT_WIDTH = 320
 _T_RANGE = (0.02, 0.995)  # transmissions outside this say little about σ
@@ -60,7 +61,7 @@ def _default_airlight(images: list[np.ndarray]) -> np.ndarray:
 
 def initial_medium(dataset, cfg) -> MediumInit:
     """The starting airlight and extinction for ``cfg`` (a MediumConfig) on ``dataset``."""
-    extent = 1.1 * float(dataset.scene_radius)
+    extent = scene_extent(dataset)
     train_idx = dataset.split("train")
     picks = _views_for_init(train_idx, cfg.init_views)
     shrunk = {i: _shrunk(np.asarray(dataset.images[i], np.float32)) for i in picks}

@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 from ..raster import Camera
-from .medium import MediumField, trilinear
+from .medium import MediumField, RayIntegrals, trilinear
 
 
 @dataclass(frozen=True)
@@ -31,11 +31,6 @@ class GaussianMedium:
 
     trans_direct: Tensor  # [N, 3] τ_D,i
     scatter: Tensor  # [N, 3] (1 − τ_B,i) A_i
-
-
-def camera_center(camera: Camera) -> Tensor:  # [3]
-    rot, t = camera.viewmat[:3, :3], camera.viewmat[:3, 3]
-    return -(rot.T @ t)
 
 
 def pixel_rays(camera: Camera, u: Tensor, v: Tensor) -> Tensor:  # u, v [...] pixel coords -> [..., 3] unit dirs
@@ -51,7 +46,7 @@ class ExactMedium:
 
     def __init__(self, field: MediumField, camera: Camera, far: float, samples: int, background_cell_px: int = 8):
         self.field, self.camera, self.far, self.samples = field, camera, float(far), int(samples)
-        self.center = camera_center(camera).to(field.params["grid"].dtype)
+        self.center = camera.center.to(field.params["grid"].dtype)
         self.background_cell_px = background_cell_px
 
     def lookup(self, means: Tensor) -> GaussianMedium:  # [N, 3]
@@ -75,7 +70,7 @@ class FrustumMedium:
                  max_rays: int = 32, margin: float = 0.1):
         self.field, self.camera = field, camera
         dtype = field.params["grid"].dtype
-        self.center = camera_center(camera).to(dtype)
+        self.center = camera.center.to(dtype)
         self.far = float(far)
         w, h = int(camera.width), int(camera.height)
         self.u_range = (-margin * w, (1 + margin) * w)
@@ -97,9 +92,7 @@ class FrustumMedium:
         gv, gu, k1 = self.num_v, self.num_u, samples + 1
         # [Gv, Gu, K+1, 6]: (τ_D, S) at every lattice node, axes (v, u, w)
         self.volume = torch.cat([integrals.trans_direct, integrals.scatter], dim=-1).view(gv, gu, k1, 6)
-        far_values = torch.cat([integrals.scatter[:, -1] + integrals.trans_back[:, -1] * field.background,
-                                integrals.trans_direct[:, -1]], dim=-1)  # [Gv·Gu, 6]
-        self.far_lattice = far_values.view(gv, gu, 6)
+        self.far_lattice = _far_values(field, integrals).view(gv, gu, 6)
 
     def lookup(self, means: Tensor) -> GaussianMedium:  # [N, 3]
         """Trilinear read at each Gaussian's (v, u, w). The Gaussians' positions enter as constants: their
@@ -122,6 +115,12 @@ class FrustumMedium:
 
     def background(self) -> tuple[Tensor, Tensor]:  # ([H, W, 3] A_∞, [H, W, 3] τ_D(far))
         return _upsample_lattice(self.far_lattice, self.camera, self.u_range, self.v_range)
+
+
+def _far_values(field: MediumField, integrals: RayIntegrals) -> Tensor:  # [R, 6]
+    """(A_∞, τ_D(far)) per ray: A_∞ = S(far) + τ_B(far) · bg."""
+    return torch.cat([integrals.scatter[:, -1] + integrals.trans_back[:, -1] * field.background,
+                      integrals.trans_direct[:, -1]], dim=-1)
 
 
 def _normalised(value: Tensor, lo: float, hi: float) -> Tensor:
@@ -156,7 +155,7 @@ def _background_from_lattice(field: MediumField, camera: Camera, far: float, sam
                              cell_px: float) -> tuple[Tensor, Tensor]:
     """A_∞ and τ_D(far) on rays every ``cell_px`` pixels with K samples uniform in distance, upsampled."""
     dtype = field.params["grid"].dtype
-    center = camera_center(camera).to(dtype)
+    center = camera.center.to(dtype)
     w, h = int(camera.width), int(camera.height)
     num_u, num_v = max(2, math.ceil(w / cell_px) + 1), max(2, math.ceil(h / cell_px) + 1)
     u = torch.linspace(0, w, num_u, dtype=dtype, device=center.device)
@@ -165,9 +164,8 @@ def _background_from_lattice(field: MediumField, camera: Camera, far: float, sam
     dirs = pixel_rays(camera, uu, vv).reshape(-1, 3)
     t_nodes = torch.linspace(0, far, samples + 1, dtype=dtype, device=center.device)
     integrals = field.integrate(center.expand_as(dirs), dirs, t_nodes.expand(dirs.shape[0], -1))
-    far_values = torch.cat([integrals.scatter[:, -1] + integrals.trans_back[:, -1] * field.background,
-                            integrals.trans_direct[:, -1]], dim=-1)
-    return _upsample_lattice(far_values.view(num_v, num_u, 6), camera, (0.0, float(w)), (0.0, float(h)))
+    return _upsample_lattice(_far_values(field, integrals).view(num_v, num_u, 6), camera, (0.0, float(w)),
+                             (0.0, float(h)))
 
 
 EVALUATIONS = {"frustum": FrustumMedium, "gaussian": ExactMedium}

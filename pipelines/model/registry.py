@@ -106,9 +106,7 @@ class GaussianSplatModel:
     def splats(self, camera: Camera, sh_degree: int) -> tuple[GaussianParams, Tensor]:
         """The rasterizer's Gaussians and their clean colours c_i [N, 3] toward ``camera``."""
         p = self.gaussians
-        rot, t = camera.viewmat[:3, :3], camera.viewmat[:3, 3]
-        center = -(rot.T @ t)
-        dirs = p["means"] - center
+        dirs = p["means"] - camera.center
         dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         colors = G.sh_to_rgb(p["sh_dc"], p["sh_rest"], dirs, sh_degree)
         params = GaussianParams(means=p["means"], quats=p["quats"], scales=G.scales(p), opacities=G.opacity(p))

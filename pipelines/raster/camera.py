@@ -33,6 +33,11 @@ class Camera:
             raise ValueError(f"need 0 < near < far, got near={self.near}, far={self.far}")
 
     @property
+    def center(self) -> Tensor:  # [3] camera centre in world coordinates, −Rᵀ t
+        rot, t = self.viewmat[:3, :3], self.viewmat[:3, 3]
+        return -(rot.T @ t)
+
+    @property
     def intrinsics(self) -> tuple[float, float, float, float]:
         """(fx, fy, cx, cy) as Python floats."""
         K = self.K.detach().double().cpu()

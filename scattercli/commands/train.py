@@ -96,12 +96,14 @@ def command(work: Path, model: str, run_name: str | None, max_steps: int, seed: 
     except ValueError as exc:
         raise UserError(str(exc)) from None
     medium_opts = {"kind": medium_kind, "resolution": medium_grid, "samples": medium_samples,
-                   "evaluation": medium_eval, "far_factor": medium_far, "lr": medium_lr, "tv_weight": medium_tv, "init": medium_init}
+                   "evaluation": medium_eval, "far_factor": medium_far, "lr": medium_lr, "tv_weight": medium_tv,
+                   "init": medium_init}
     given = {k: v for k, v in medium_opts.items() if v is not None}
     if "lr" in given:
         given["lr_final"] = given["lr"] / 10
     medium = MediumConfig(**given) if model in MEDIUM_MODELS or given else None
-    run(TrainConfig(work=work, model=model, medium=medium, run_name=run_name, max_steps=max_steps, seed=seed, backend=backend,
+    run(TrainConfig(work=work, model=model, medium=medium, run_name=run_name, max_steps=max_steps, seed=seed,
+                    backend=backend,
                     downscale=downscale, checkpoint_every=checkpoint_every, eval_every=eval_every,
                     log_every=log_every, sh_degree_interval=sh_degree_interval, densify=strategy,
                     learn_background=learn_background, num_threads=num_threads, resume=resume, force=force))
