@@ -64,3 +64,63 @@ def ground_truth_scores(model, dataset, gt_dir: Path, indices: list[int], *, sh_
         scores["airlight_err"] = float(np.linalg.norm(learned - truth))
         scores["airlight_err_max"] = float(np.abs(learned - truth).max())
     return scores
+
+
+@torch.no_grad()
+def consistency_scores(model, dataset, test_indices: list[int], *, sh_degree: int, backend: str = "auto",
+                       min_views: int = 3) -> dict[str, Any]:
+    """The cross-view consistency metrics of SPEC §6:
+
+    - ΔPSNR = max − min of the test views' PSNR (and their std);
+    - colour variance of the clean render Ĵ_v at each SfM anchor's pixel across the views that observe it
+      (anchors with ≥ ``min_views``, every registered view), averaged over RGB and anchors;
+    - depth variance: D_v at the same pixels back-projected to 3-D, the mean squared distance from the
+      anchor's centroid, over scene-scale² (scene-scale = the camera centres' radius around their mean).
+
+    "At x's pixel" is the pixel that contains the track element (no interpolation across silhouettes).
+    """
+    from .metrics.consistency import backproject, color_variance, delta_psnr, depth_variance
+
+    device = next(iter(model.gaussians.values())).device
+    tracks = [t for t in dataset.tracks if len(t.view_indices) >= min_views]
+    width = max((len(t.view_indices) for t in tracks), default=0)
+    clean = torch.zeros(len(tracks), width, 3, dtype=torch.float64)
+    points = torch.zeros(len(tracks), width, 3, dtype=torch.float64)
+    valid = torch.zeros(len(tracks), width, dtype=torch.bool)
+    has_depth = torch.zeros(len(tracks), width, dtype=torch.bool)
+    by_view: dict[int, list[tuple[int, int]]] = {}
+    for a, track in enumerate(tracks):
+        for k, v in enumerate(track.view_indices):
+            by_view.setdefault(int(v), []).append((a, k))
+    psnrs = []
+    for i in range(len(dataset.views)):
+        if i not in by_view and i not in test_indices:
+            continue
+        view = dataset.views[i]
+        render = model.render(camera_from_view(view, device), sh_degree=sh_degree, backend=backend, components=True)
+        if i in test_indices:
+            image = torch.from_numpy(np.ascontiguousarray(dataset.images[i])).to(device)
+            psnrs.append(psnr(render.rgb.clamp(0, 1), image))
+        if i not in by_view:
+            continue
+        slots = by_view[i]
+        pixels = torch.tensor(np.array([tracks[a].pixels[k] for a, k in slots]), dtype=torch.float64)
+        col = pixels[:, 0].floor().long().clamp(0, int(view.width) - 1)
+        row = pixels[:, 1].floor().long().clamp(0, int(view.height) - 1)
+        depth = render.depth[..., 0].double().cpu()[row, col]
+        rows = torch.tensor([a for a, _ in slots])
+        cols = torch.tensor([k for _, k in slots])
+        clean[rows, cols] = render.clean.clamp(0, 1).double().cpu()[row, col]
+        hit = depth > 0  # a pixel that sees nothing has no depth to back-project
+        world = backproject(depth, pixels, torch.tensor(np.asarray(view.K)),
+                            torch.tensor(np.asarray(view.cam_from_world)))
+        points[rows, cols] = world
+        valid[rows, cols] = True
+        has_depth[rows, cols] = hit
+    scores = {"color_variance": color_variance(clean, valid, min_views=min_views),
+              "depth_variance": depth_variance(points, has_depth, float(dataset.scene_radius),
+                                               min_views=min_views),
+              "consistency_anchors": len(tracks)}
+    if psnrs:
+        scores.update(delta_psnr(psnrs))
+    return scores

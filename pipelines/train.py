@@ -47,7 +47,10 @@ from .common.errors import UserError
 from .common.stage import MANIFEST, hash_inputs, read_manifest, require_done
 from .common.stage import comparable_config as stage_comparable_config
 from .model.hybrid import MediumConfig
-from .model.registry import MEDIUM_MODELS, MODELS, GaussianLearningRates, camera_from_view, scene_extent
+from .model.full import ConsistencyConfig
+from .model.registry import (
+    CONSISTENCY_MODELS, MEDIUM_MODELS, MODELS, GaussianLearningRates, camera_from_view, scene_extent,
+)
 from .model.strategy import DensifyConfig, DensityStrategy
 
 METRICS = "metrics.jsonl"
@@ -55,6 +58,7 @@ POINT_CLOUD = "point_cloud.ply"
 CKPT_DIR = "ckpts"
 # Beyond the stages' common list: options that change where a run resumes or what it keeps on disk.
 _NOT_COMPARED = frozenset({"resume", "fail_at_step", "keep_checkpoints"})
+EARLY_STOP_MIN_STEPS = 5000  # early stopping is on by default from this many steps
 
 
 class TrainingInterrupted(UserError):
@@ -82,6 +86,13 @@ class TrainConfig:
     background: tuple[float, float, float] = (0.5, 0.5, 0.5)  # initial value when learned
     learn_background: bool = True
     medium: MediumConfig | None = None  # the medium branch of hybrid models (None: the defaults for them)
+    consistency: ConsistencyConfig | None = None  # the terms of `full` (None: the defaults for it)
+    # Early stopping: stop when the validation loss (photometric, over ``val_views`` training views held
+    # out of training) has not improved for ``patience`` checks in a row, counted once density control is
+    # over. None: 5 for runs of at least 5000 steps, off (0) for shorter ones.
+    patience: int | None = None
+    val_views: int = 2
+    val_every: int = 500
     keep_checkpoints: int = 3  # newest checkpoints kept on disk (0: all)
     num_threads: int | None = None
     resume: bool = False
@@ -120,8 +131,24 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
     elif medium is not None:
         raise UserError(f"--model {cfg.model} has no medium; the medium options apply to "
                         f"{', '.join(sorted(MEDIUM_MODELS))}")
-    return replace(cfg, run_name=run_name, densify=densify, medium=medium,
-                   background=tuple(float(c) for c in cfg.background))
+    consistency = cfg.consistency
+    if cfg.model in CONSISTENCY_MODELS:
+        consistency = consistency if consistency is not None else ConsistencyConfig()
+        try:
+            consistency.check()
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+    elif consistency is not None:
+        raise UserError(f"--model {cfg.model} has no consistency terms; --no-hl/--no-mf/--no-fr and the λs apply "
+                        f"to {', '.join(sorted(CONSISTENCY_MODELS))}")
+    patience = cfg.patience if cfg.patience is not None else (5 if cfg.max_steps >= EARLY_STOP_MIN_STEPS else 0)
+    if patience < 0:
+        raise UserError(f"--patience must be ≥ 0, got {patience}")
+    if patience and (cfg.val_views < 1 or cfg.val_every < 1):
+        raise UserError(f"early stopping needs --val-views ≥ 1 and --val-every ≥ 1, got {cfg.val_views} and "
+                        f"{cfg.val_every}")
+    return replace(cfg, run_name=run_name, densify=densify, medium=medium, consistency=consistency,
+                   patience=patience, background=tuple(float(c) for c in cfg.background))
 
 
 def comparable_config(cfg: TrainConfig) -> dict[str, Any]:
@@ -212,6 +239,8 @@ class _Session:
     strategy: DensityStrategy | None
     sampler: ViewSampler
     split_generator: torch.Generator
+    # early stopping: best validation loss so far, its step, checks since it last improved
+    early: dict[str, Any] = field(default_factory=lambda: {"best": None, "best_step": 0, "bad": 0})
 
     def payload(self, config: dict[str, Any]) -> dict[str, Any]:
         return {
@@ -222,6 +251,7 @@ class _Session:
             "strategy_state": self.strategy.state_dict() if self.strategy else {},
             "rng_states": {**global_rng_states(), "sampler": self.sampler.state_dict(),
                            "densify": self.split_generator.get_state()},
+            "early_stopping": dict(self.early),
             "config": config,
             "tool_version": __version__,
         }
@@ -285,9 +315,16 @@ def run(cfg: TrainConfig) -> Path:
 
     dataset = load_dataset(calib, downscale=cfg.downscale)
     train_idx, test_idx = dataset.split("train"), dataset.split("test")
+    val_idx = validation_views(train_idx, cfg.val_views) if cfg.patience else []
+    if val_idx and len(train_idx) <= len(val_idx):
+        _write_status(run_dir, record, "failed", error="too few views for validation")
+        raise UserError(f"early stopping holds out {len(val_idx)} training views but there are only "
+                        f"{len(train_idx)}; lower --val-views or pass --patience 0", calib)
+    train_idx = [i for i in train_idx if i not in set(val_idx)]
     images = [torch.from_numpy(np.ascontiguousarray(im)).to(device) for im in dataset.images]
     cameras = [camera_from_view(v, device) for v in dataset.views]
     model = MODELS[cfg.model](read_gaussian_ply(init_ply), dataset, cfg).to(device)
+    model.attach(dataset, train_idx)
     session = _new_session(cfg, model, dataset, train_idx)
 
     start_step = 0
@@ -298,15 +335,17 @@ def run(cfg: TrainConfig) -> Path:
     else:
         (run_dir / METRICS).unlink(missing_ok=True)
 
-    info(f"train: {cfg.model} on {device.type}, {model.num_gaussians} Gaussians, {len(train_idx)} train / {len(test_idx)} test views "
-         f"({dataset.views[0].width}×{dataset.views[0].height}), steps {start_step + 1}..{cfg.max_steps}, "
-         f"seed {cfg.seed}")
+    val_text = f" / {len(val_idx)} validation (patience {cfg.patience})" if val_idx else ""
+    info(f"train: {cfg.model} on {device.type}, {model.num_gaussians} Gaussians, {len(train_idx)} train / "
+         f"{len(test_idx)} test{val_text} views ({dataset.views[0].width}×{dataset.views[0].height}), "
+         f"steps {start_step + 1}..{cfg.max_steps}, seed {cfg.seed}")
     t0 = time.perf_counter()
     last_ckpt = resume_from
     final_eval: dict[str, float] = {}
     with open(run_dir / METRICS, "a", encoding="utf-8") as metrics_file, _SigintFlag() as sigint, \
             progress() as bar:
         task = bar.add_task(f"train {cfg.run_name}", total=cfg.max_steps, completed=start_step, stats="")
+        stopped_at = None
         for step in range(start_step + 1, cfg.max_steps + 1):
             loss_value, train_psnr, extra = _train_step(cfg, session, step, images, cameras)
             if not math.isfinite(loss_value) or not _finite_params(session.optimizer):
@@ -315,24 +354,34 @@ def run(cfg: TrainConfig) -> Path:
                 _write_status(run_dir, record, "failed", error=f"non-finite {what} at step {step}")
                 raise UserError(f"training diverged: non-finite {what} at step {step}; {good} "
                                 "(lower the learning rates, then --resume or --force)", run_dir)
-            evaluate_now = cfg.eval_every and step % cfg.eval_every == 0 and step != cfg.max_steps
-            if step % cfg.log_every == 0 or evaluate_now or step == cfg.max_steps:
+            validate_now = bool(val_idx) and step % cfg.val_every == 0
+            if validate_now:
+                extra["val_loss"] = validation_loss(session.model, cameras, images, val_idx, cfg, step)
+                if _early_stop_update(session.early, extra["val_loss"], step, cfg):
+                    stopped_at = step
+            last = step == cfg.max_steps or stopped_at is not None
+            evaluate_now = cfg.eval_every and step % cfg.eval_every == 0 and not last
+            if step % cfg.log_every == 0 or evaluate_now or validate_now or last:
                 row = {"step": step, "loss": loss_value, "train_psnr": train_psnr,
                        "num_gaussians": session.model.num_gaussians,
                        "sh_degree": sh_degree_at(step, cfg.sh_degree_interval, cfg.max_sh_degree),
                        "lr_means": session.optimizer.param_groups[0]["lr"], **extra,
                        **session.model.log_values()}
-                if evaluate_now or step == cfg.max_steps:
+                if evaluate_now or last:
                     final_eval = evaluate(session.model, cameras, images, test_idx, cfg, step)
                     row.update(final_eval)
                 row["elapsed_s"] = round(time.perf_counter() - t0, 3)
                 metrics_file.write(json.dumps(row) + "\n")
                 metrics_file.flush()
                 bar.update(task, stats=_stats_text(row))
-            if step % cfg.checkpoint_every == 0 or step == cfg.max_steps or sigint.raised:
+            if step % cfg.checkpoint_every == 0 or last or sigint.raised:
                 last_ckpt = save_checkpoint(ckpt_dir, step, session.payload(config))
                 prune_checkpoints(ckpt_dir, cfg.keep_checkpoints)
             bar.update(task, completed=step)
+            if stopped_at is not None:
+                info(f"train: early stop at step {step}: validation loss has not improved for {cfg.patience} "
+                     f"checks (best {session.early['best']:.5f} at step {session.early['best_step']})")
+                break
             if sigint.raised and step != cfg.max_steps:
                 _write_status(run_dir, record, "interrupted", step=step)
                 raise TrainingInterrupted(f"interrupted at step {step}; checkpoint written to {last_ckpt} "
@@ -349,8 +398,13 @@ def run(cfg: TrainConfig) -> Path:
         "wall_s": round(time.perf_counter() - t0, 3),
         "outputs": {"point_cloud": POINT_CLOUD, "metrics": METRICS, **{Path(n).stem: n for n in artifacts},
                     "checkpoint": str(last_ckpt.relative_to(run_dir)) if last_ckpt else None},
-        "result": {"steps": cfg.max_steps, "num_gaussians": session.model.num_gaussians, **final_eval},
+        "result": {"steps": stopped_at or cfg.max_steps, "num_gaussians": session.model.num_gaussians,
+                   **final_eval},
     })
+    if val_idx:
+        record["result"]["early_stopping"] = {
+            "stopped_at": stopped_at, "best_val_loss": session.early["best"],
+            "best_step": session.early["best_step"], "validation_views": [dataset.names[i] for i in val_idx]}
     atomic.write_json(run_dir / MANIFEST, record)
     psnr_text = f", test PSNR {final_eval['test_psnr']:.2f} dB" if final_eval.get("test_psnr") is not None else ""
     info(f"train: done, {session.model.num_gaussians} Gaussians{psnr_text} → {run_dir}")
@@ -387,6 +441,7 @@ def _restore(session: _Session, cfg: TrainConfig, path: Path, config: dict[str, 
     set_global_rng_states(rng)
     session.sampler.load_state_dict(rng["sampler"])
     session.split_generator.set_state(rng["densify"])
+    session.early = dict(data.get("early_stopping", session.early))
     return int(data["step"])
 
 
@@ -406,12 +461,12 @@ def _train_step(cfg: TrainConfig, s: _Session, step: int, images, cameras) -> tu
     extra: dict[str, float] = {}
     if render.transmission is not None:
         extra["mean_transmission"] = float(render.transmission.detach().mean())
-    terms = s.model.regularizers(render)
+    terms = s.model.regularizers(render, index)
     if terms:
         extra["loss_photo"] = float(loss.detach())
-    for name, value in terms.items():
-        loss = loss + value
-        extra[f"loss_{name}"] = float(value.detach())
+    for name, (weight, value) in terms.items():
+        loss = loss + weight * value
+        extra[f"loss_{name}"] = float(value.detach())  # unweighted; the weights are in the manifest
     if cfg.fail_at_step is not None and step == cfg.fail_at_step:
         loss = loss * float("nan")
     loss_value = float(loss.detach())
@@ -446,6 +501,39 @@ def evaluate(model, cameras, images, indices: list[int], cfg: TrainConfig, step:
         if min(rgb.shape[:2]) >= 11:  # SSIM needs a whole 11×11 window
             ssims.append(float(ssim(rgb, images[i])))
     return {"test_psnr": float(np.mean(psnrs)), "test_ssim": float(np.mean(ssims)) if ssims else None}
+
+
+def validation_views(train_idx: list[int], count: int) -> list[int]:
+    """``count`` training views spread evenly over the (name-sorted) training split, held out for validation."""
+    n = len(train_idx)
+    if count <= 0 or n == 0:
+        return []
+    picks = sorted({min(n - 1, int((k + 0.5) * n / count)) for k in range(count)})
+    return [train_idx[p] for p in picks]
+
+
+@torch.no_grad()
+def validation_loss(model, cameras, images, indices: list[int], cfg: TrainConfig, step: int) -> float:
+    """Mean photometric loss (the training loss without the model's extra terms) over ``indices``."""
+    from .losses import photometric_loss
+
+    degree = sh_degree_at(step, cfg.sh_degree_interval, cfg.max_sh_degree)
+    losses = [float(photometric_loss(model.render(cameras[i], sh_degree=degree, backend=cfg.backend).rgb,
+                                     images[i])[0]) for i in indices]
+    return float(np.mean(losses))
+
+
+def _early_stop_update(state: dict[str, Any], value: float, step: int, cfg: TrainConfig) -> bool:
+    """Record a validation loss; True when training should stop. Checks during density control (whose
+    opacity resets raise the loss on purpose) update the best value but never count against patience."""
+    densifying = cfg.densify.enabled and step < cfg.densify.refine_stop
+    if state["best"] is None or value < state["best"] * (1 - 1e-4):
+        state.update(best=value, best_step=step, bad=0)
+        return False
+    if densifying:
+        return False
+    state["bad"] += 1
+    return state["bad"] >= cfg.patience
 
 
 def training_device(backend: str) -> torch.device:
@@ -526,6 +614,8 @@ def config_from_record(record: dict[str, Any], work: Path) -> TrainConfig:
         kwargs["learning_rates"] = GaussianLearningRates(**kwargs["learning_rates"])
     if kwargs.get("medium") is not None:
         kwargs["medium"] = MediumConfig(**kwargs["medium"])
+    if kwargs.get("consistency") is not None:
+        kwargs["consistency"] = ConsistencyConfig(**kwargs["consistency"])
     if kwargs.get("background") is not None:
         kwargs["background"] = tuple(kwargs["background"])
     return TrainConfig(**kwargs)

@@ -21,7 +21,7 @@ ray per ~16 pixels), so the medium image cannot carry the scene's detail either 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -56,12 +56,15 @@ class MediumConfig:
     tv_weight: float = 1e-3  # total-variation prior on the raw grid
     init: str = "hazelines"  # starting airlight and extinction: single-image haze-lines, or "default"
     init_views: int = 8  # views the haze-lines initialisation looks at
+    precision: str = "auto"  # medium branch under bf16 autocast: "auto" (on CUDA), "bf16" (anywhere), "fp32"
 
     def check(self) -> None:
         if self.kind not in MEDIA:
             raise ValueError(f"--medium must be one of {', '.join(MEDIA)}, got {self.kind!r}")
         if self.evaluation not in EVALUATIONS:
             raise ValueError(f"--medium-eval must be one of {', '.join(EVALUATIONS)}, got {self.evaluation!r}")
+        if self.precision not in ("auto", "bf16", "fp32"):
+            raise ValueError(f"--medium-precision must be auto, bf16 or fp32, got {self.precision!r}")
         if self.init not in ("hazelines", "default"):
             raise ValueError(f"--medium-init must be hazelines or default, got {self.init!r}")
         for name in ("resolution", "samples", "max_rays", "init_views"):
@@ -99,37 +102,60 @@ class HybridModel(GaussianSplatModel):
         return EVALUATIONS["gaussian"](self.medium, camera, self.far, cfg.samples)
 
     def render(self, camera: Camera, *, sh_degree: int, backend: str = "auto", components: bool = False) -> Render:
+        return self._render(camera, sh_degree, backend, "components" if components else "train")
+
+    def medium_autocast(self) -> torch.autocast:
+        """bf16 autocast around the medium branch: on CUDA by default (``precision`` "auto"), anywhere with
+        "bf16". It changes the matrix products (ray directions, projections, the far-field upsampling);
+        the transmittance sums stay float32, as autocast keeps cumsum and exp in full precision."""
+        device = self.medium.params["grid"].device
+        precision = self.config.precision
+        enabled = precision == "bf16" or (precision == "auto" and device.type == "cuda")
+        return torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=enabled)
+
+    def _render(self, camera: Camera, sh_degree: int, backend: str, layout: str) -> Render:
+        """``layout``: "train" composites [c', τ̄]; "terms" adds [τc, c] for the consistency terms (the first
+        four channels, and so C, are the same numbers as "train"); "components" [τc, S, c, τ]."""
         params, colors = self.splats(camera, sh_degree)
-        view = self.view_medium(camera)
-        med = view.lookup(params.means)
+        with self.medium_autocast():
+            view = self.view_medium(camera)
+            med = view.lookup(params.means)
+            far_radiance, far_trans = view.background()
         trans = med.trans_direct.to(colors.dtype)
         scatter = med.scatter.to(colors.dtype)
-        if components:
+        far_radiance, far_trans = far_radiance.to(colors.dtype), far_trans.to(colors.dtype)
+        if layout == "components":
             channels = torch.cat([trans * colors, scatter, colors, trans], dim=-1)
         else:
-            channels = torch.cat([trans * colors + scatter, trans.mean(-1, keepdim=True)], dim=-1)
+            parts = [trans * colors + scatter, trans.mean(-1, keepdim=True)]
+            if layout == "terms":
+                parts += [trans * colors, colors]
+            channels = torch.cat(parts, dim=-1)
         out = rasterize(params, camera, channels, backend=backend)
-        far_radiance, far_trans = view.background()
         residual = 1 - out.alpha  # T_N
-        far_radiance, far_trans = far_radiance.to(colors.dtype), far_trans.to(colors.dtype)
-        if components:
+        sky = self.medium.background.to(colors.dtype)
+        if layout == "components":
             surface, inscatter, clean, trans_map = out.colors.split(3, dim=-1)
             medium = inscatter + residual * far_radiance
-            clean = clean + residual * self.medium.background.to(colors.dtype)
             return Render(rgb=surface + medium, alpha=out.alpha, depth=out.depth, means2d=out.means2d,
-                          radii=out.radii, clean=clean, surface=surface, medium=medium,
-                          transmission=trans_map + residual * far_trans)
+                          radii=out.radii, clean=clean + residual * sky, surface=surface, medium=medium,
+                          transmission=trans_map + residual * far_trans, medium_view=view)
         rgb = out.colors[..., :3] + residual * far_radiance
-        transmission = out.colors[..., 3:] + residual * far_trans.mean(-1, keepdim=True)
-        return Render(rgb=rgb, alpha=out.alpha, depth=out.depth, means2d=out.means2d, radii=out.radii,
-                      transmission=transmission)
+        transmission = out.colors[..., 3:4] + residual * far_trans.mean(-1, keepdim=True)
+        render = Render(rgb=rgb, alpha=out.alpha, depth=out.depth, means2d=out.means2d, radii=out.radii,
+                        transmission=transmission, medium_view=view)
+        if layout == "terms":
+            surface = out.colors[..., 4:7]
+            render = replace(render, surface=surface, medium=rgb - surface,
+                             clean=out.colors[..., 7:10] + residual * sky)
+        return render
 
-    def regularizers(self, render: Render) -> dict[str, Tensor]:
+    def regularizers(self, render: Render, view: int) -> dict[str, tuple[float, Tensor]]:
         from ..losses.medium import total_variation
 
         if self.config.tv_weight == 0:
             return {}
-        return {"medium_tv": self.config.tv_weight * total_variation(self.medium.params["grid"])}
+        return {"medium_tv": (self.config.tv_weight, total_variation(self.medium.params["grid"]))}
 
     def param_groups(self) -> list[dict[str, Any]]:
         groups = super().param_groups()
@@ -196,7 +222,8 @@ def scene_box(dataset, points: np.ndarray, pad: float = 0.1) -> tuple[np.ndarray
     return center, half
 
 
-def build_hybrid(init: GaussianPly, dataset, cfg) -> HybridModel:
+def build_hybrid(init: GaussianPly, dataset, cfg, model_class: type = HybridModel, **extra) -> HybridModel:
+    """The hybrid model (or a subclass, given its extra constructor arguments) from the seed Gaussians."""
     from .medium_init import initial_medium
 
     mcfg: MediumConfig = cfg.medium
@@ -205,7 +232,7 @@ def build_hybrid(init: GaussianPly, dataset, cfg) -> HybridModel:
     center, half = scene_box(dataset, init.means)
     start = initial_medium(dataset, mcfg)
     field = MediumField(mcfg.kind, center, half, mcfg.resolution, sigma_unit=1.0 / extent, init=start)
-    return HybridModel(params, extent, cfg.learning_rates, field, mcfg, start)
+    return model_class(params, extent, cfg.learning_rates, field, mcfg, start, **extra)
 
 
 __all__ = ["HybridModel", "MediumConfig", "build_hybrid", "scene_box"]

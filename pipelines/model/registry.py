@@ -33,6 +33,9 @@ class Render:
     surface: Tensor | None = None  # Î_surf = Σ T_i α_i τ_i c_i
     medium: Tensor | None = None  # Î_vol = Σ T_i α_i (1 − τ_i) A_i + T_N A_∞
     transmission: Tensor | None = None  # Σ T_i α_i τ_i + T_N τ(far)
+    # Medium models: the view's medium evaluation (``medium_view.FrustumMedium`` / ``ExactMedium``), so that
+    # terms can read τ and S at other points of this view without integrating again.
+    medium_view: Any = None
 
 
 class Model(Protocol):
@@ -41,7 +44,11 @@ class Model(Protocol):
 
     def render(self, camera: Camera, *, sh_degree: int, backend: str, components: bool = False) -> Render: ...
     def param_groups(self) -> list[dict[str, Any]]: ...
-    def regularizers(self, render: Render) -> dict[str, Tensor]: ...  # weighted terms added to the loss
+    # Called once before training with the views it trains on (models whose terms need the SfM tracks).
+    def attach(self, dataset, train_views: list[int]) -> None: ...
+    # The render of training view ``view`` -> extra loss terms by name, as (weight, unweighted value);
+    # the loop adds weight · value and logs the value as loss_<name>.
+    def regularizers(self, render: Render, view: int) -> dict[str, tuple[float, Tensor]]: ...
     def log_values(self) -> dict[str, Any]: ...  # extra metrics.jsonl fields at a logged step
     def artifacts(self) -> dict[str, dict[str, Any]]: ...  # JSON files for the run folder, by name
     def state_dict(self) -> dict[str, Any]: ...
@@ -122,7 +129,10 @@ class GaussianSplatModel:
                              transmission=torch.ones_like(out.colors))
         return render
 
-    def regularizers(self, render: Render) -> dict[str, Tensor]:
+    def attach(self, dataset, train_views: list[int]) -> None:
+        pass
+
+    def regularizers(self, render: Render, view: int) -> dict[str, tuple[float, Tensor]]:
         return {}
 
     def log_values(self) -> dict[str, Any]:
@@ -176,6 +186,14 @@ def _build_hybrid(init: GaussianPly, dataset, cfg) -> Model:
     return build_hybrid(init, dataset, cfg)
 
 
-MODELS: dict[str, Callable[..., Model]] = {"3dgs": build_3dgs, "hybrid": _build_hybrid}
+def _build_full(init: GaussianPly, dataset, cfg) -> Model:
+    from .full import build_full
+
+    return build_full(init, dataset, cfg)
+
+
+MODELS: dict[str, Callable[..., Model]] = {"3dgs": build_3dgs, "hybrid": _build_hybrid, "full": _build_full}
 # models with a medium branch (they take --medium and the medium options)
-MEDIUM_MODELS = frozenset({"hybrid"})
+MEDIUM_MODELS = frozenset({"hybrid", "full"})
+# models with the consistency terms of SPEC §3 (they take --no-hl/--no-mf/--no-fr and the λs)
+CONSISTENCY_MODELS = frozenset({"full"})

@@ -56,6 +56,23 @@ def _model_names() -> list[str]:
 @click.option("--medium-tv", type=float, default=None, help="Weight of the medium's total-variation prior [1e-3].")
 @click.option("--medium-init", type=click.Choice(["hazelines", "default"]), default=None,
               help="Start the airlight and extinction from single-image haze-lines, or from defaults [hazelines].")
+@click.option("--medium-precision", type=click.Choice(["auto", "bf16", "fp32"]), default=None,
+              help="bf16 autocast for the medium branch: on CUDA (auto), everywhere (bf16) or never [auto].")
+@click.option("--no-hl", "no_hl", is_flag=True, help="full without the haze-lines colour consistency (ablation).")
+@click.option("--no-mf", "no_mf", is_flag=True, help="full without the microflake scattering consistency (ablation).")
+@click.option("--no-fr", "no_fr", is_flag=True, help="full without the frequency-aware decoupling (ablation).")
+@click.option("--lambda-hl", type=float, default=None, help="Weight of L_HL in full [1.0].")
+@click.option("--lambda-mf", type=float, default=None, help="Weight of L_MF in full [0.5].")
+@click.option("--lambda-fr", type=float, default=None, help="Weight of L_FR in full [0.1].")
+@click.option("--hl-batch", type=int, default=None, help="Haze-line anchors of the rendered view per step [512].")
+@click.option("--mf-points", type=int, default=None, help="Medium points per step for L_MF [256].")
+@click.option("--fr-cutoff", type=float, default=None, help="L_FR's radial cutoff, cycles per pixel [0.05].")
+@click.option("--patience", type=int, default=None,
+              help="Early stopping: validation checks without improvement before stopping, counted after "
+                   "density control; 0 turns it off [5 for runs of 5000+ steps, else 0].")
+@click.option("--val-views", type=int, default=2, show_default=True,
+              help="Training views held out for the validation loss (when early stopping is on).")
+@click.option("--val-every", type=int, default=500, show_default=True, help="Validation loss every this many steps.")
 @click.option("--resume", is_flag=True, help="Continue an unfinished run from its newest checkpoint.")
 @threads_opt
 @force_opt
@@ -63,7 +80,9 @@ def command(work: Path, model: str, run_name: str | None, max_steps: int, seed: 
             downscale: int, checkpoint_every: int, eval_every: int, log_every: int, sh_degree_interval: int,
             densify: bool, refine_start, refine_stop, refine_every, reset_every, grad_threshold, prune_opacity,
             max_gaussians, learn_background: bool, medium_kind, medium_grid, medium_samples, medium_eval,
-            medium_far, medium_lr, medium_tv, medium_init, resume: bool, num_threads, force: bool) -> None:
+            medium_far, medium_lr, medium_tv, medium_init, medium_precision, no_hl: bool, no_mf: bool,
+            no_fr: bool, lambda_hl, lambda_mf, lambda_fr, hl_batch, mf_points, fr_cutoff, patience,
+            val_views: int, val_every: int, resume: bool, num_threads, force: bool) -> None:
     """Train a model on WORK (needs finished `calibrate` and `seed`); outputs in WORK/train/NAME/.
 
     Step-counted density-control knobs default to the 3DGS schedule (tuned for 30k steps) compressed in
@@ -75,6 +94,8 @@ def command(work: Path, model: str, run_name: str | None, max_steps: int, seed: 
       scatter-recon train work/ --model 3dgs --max-steps 7000
       scatter-recon train work/ --model hybrid --medium fog --max-steps 7000
       scatter-recon train work/ --model hybrid --medium water --run water-hybrid
+      scatter-recon train work/ --model full --medium fog --max-steps 7000
+      scatter-recon train work/ --model full --no-mf --run full-no-mf
       scatter-recon train work/ --run quick --max-steps 2000 --eval-every 500 --downscale 2
       scatter-recon train work/ --run quick --max-steps 2000 --eval-every 500 --downscale 2 --resume
     """
@@ -82,7 +103,8 @@ def command(work: Path, model: str, run_name: str | None, max_steps: int, seed: 
 
     from pipelines.common.errors import UserError
     from pipelines.model.hybrid import MediumConfig
-    from pipelines.model.registry import MEDIUM_MODELS
+    from pipelines.model.full import ConsistencyConfig
+    from pipelines.model.registry import CONSISTENCY_MODELS, MEDIUM_MODELS
     from pipelines.train import TrainConfig, default_densify, run
 
     if max_steps < 1:
@@ -97,12 +119,18 @@ def command(work: Path, model: str, run_name: str | None, max_steps: int, seed: 
         raise UserError(str(exc)) from None
     medium_opts = {"kind": medium_kind, "resolution": medium_grid, "samples": medium_samples,
                    "evaluation": medium_eval, "far_factor": medium_far, "lr": medium_lr, "tv_weight": medium_tv,
-                   "init": medium_init}
+                   "init": medium_init, "precision": medium_precision}
     given = {k: v for k, v in medium_opts.items() if v is not None}
     if "lr" in given:
         given["lr_final"] = given["lr"] / 10
     medium = MediumConfig(**given) if model in MEDIUM_MODELS or given else None
-    run(TrainConfig(work=work, model=model, medium=medium, run_name=run_name, max_steps=max_steps, seed=seed,
+    term_opts = {"lambda_hl": lambda_hl, "lambda_mf": lambda_mf, "lambda_fr": lambda_fr, "hl_batch": hl_batch,
+                 "mf_points": mf_points, "fr_cutoff": fr_cutoff}
+    terms = {k: v for k, v in term_opts.items() if v is not None}
+    terms.update({k: False for k, off in (("haze_lines", no_hl), ("microflake", no_mf), ("frequency", no_fr)) if off})
+    consistency = ConsistencyConfig(**terms) if model in CONSISTENCY_MODELS or terms else None
+    run(TrainConfig(work=work, model=model, medium=medium, consistency=consistency, patience=patience,
+                    val_views=val_views, val_every=val_every, run_name=run_name, max_steps=max_steps, seed=seed,
                     backend=backend,
                     downscale=downscale, checkpoint_every=checkpoint_every, eval_every=eval_every,
                     log_every=log_every, sh_degree_interval=sh_degree_interval, densify=strategy,

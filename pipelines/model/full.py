@@ -1,0 +1,323 @@
+"""`--model full` (the method, SPEC §3-4): `hybrid` plus the three consistency terms.
+
+    L = L_photo + λ_HL L_HL + λ_MF L_MF + λ_FR L_FR   (+ the medium's TV prior, as in `hybrid`)
+
+The terms themselves are pure functions in `pipelines.losses`; this module gathers the tensors they need
+from one training render and keeps what the other views contribute.
+
+- L_HL (`losses.hazelines.haze_line_loss`). Anchors are the SfM points seen by ≥ 2 *training* views
+  (held-out test and validation photos never enter a loss), at the exact pixel of each track element.
+  Each step's batch is the rendered view's anchors (at most ``hl_batch``, drawn at random): for the
+  rendered view, Ĵ_v is bilinearly read from the render and τ_v, S_v from this view's medium evaluation
+  (so both carry gradients); **the views of the anchor that were not rendered this step use the values
+  cached from their own last render** (detached; entries of views not rendered yet are left out). The
+  cache is refreshed for every anchor of the rendered view after the term is built. J(x) is the mean over
+  the anchor's views, so the rendered view's clean colour is pulled toward what the other views see
+  through their own medium.
+- L_MF (`losses.microflake.microflake_consistency`). ``mf_points`` points per step, each at a random
+  fraction of the rendered depth D along a random hit pixel of the rendered view (so in front of its
+  surface). Another training view counts if the point projects into it in front of its surface, tested
+  against a min-pooled copy of that view's depth from its last render (cached, ~``depth_cache_px`` cells
+  on the long side; pixels that hit nothing count as infinitely deep). Points seen so in ≥ 2 views give
+  the variance over those views of L_s(x, ω_o,v) = ρ (L_amb + E f_p(ω_l → ω_o,v | S)).
+- L_FR (`losses.frequency.frequency_loss`) on Î_surf and Î_vol of the render.
+
+The training render adds [τc, c] to hybrid's [c', τ̄] channels, so C is computed exactly as in `hybrid`:
+with all three λ = 0 a `full` run is `hybrid` bit for bit. The caches and the term sampler's generator
+are in the checkpoint, so a resumed run continues exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..raster import Camera
+from ..raster.sampling import sample_bilinear
+from .hybrid import HybridModel, MediumConfig
+from .medium import sggx_phase
+from .registry import Render, camera_from_view
+
+TERMS = ("hl", "mf", "fr")
+
+
+@dataclass(frozen=True)
+class ConsistencyConfig:
+    """The three terms of `full` and how each step samples them (recorded in the train manifest)."""
+
+    haze_lines: bool = True  # --no-hl turns the term off (not computed, not logged)
+    microflake: bool = True  # --no-mf
+    frequency: bool = True  # --no-fr
+    lambda_hl: float = 1.0  # SPEC §3
+    lambda_mf: float = 0.5
+    lambda_fr: float = 0.1
+    hl_batch: int = 512  # anchors of the rendered view per step
+    mf_points: int = 256  # medium points per step
+    fr_cutoff: float = 0.05  # radial frequency r_c, cycles per pixel
+    depth_cache_px: int = 64  # cached depth of each view: about this many cells on its long side
+
+    def check(self) -> None:
+        for name in ("lambda_hl", "lambda_mf", "lambda_fr"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be ≥ 0, got {getattr(self, name)}")
+        for name in ("hl_batch", "mf_points", "depth_cache_px"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"consistency {name} must be at least 1, got {getattr(self, name)}")
+        if not 0 < self.fr_cutoff < 0.5 * 2 ** 0.5:
+            raise ValueError(f"--fr-cutoff must be in (0, 0.707) cycles per pixel, got {self.fr_cutoff}")
+
+    @property
+    def enabled(self) -> dict[str, bool]:
+        return {"hl": self.haze_lines, "mf": self.microflake, "fr": self.frequency}
+
+
+class _Anchors:
+    """SfM track elements of the training views, with the cache of each element's last render."""
+
+    def __init__(self, dataset, train_views: list[int], device: torch.device):
+        train = set(int(v) for v in train_views)
+        xyz, track_of, view_of, pixels = [], [], [], []
+        for track in dataset.tracks:
+            keep = [k for k, v in enumerate(track.view_indices) if int(v) in train]
+            if len(keep) < 2:
+                continue
+            t = len(xyz)
+            xyz.append(np.asarray(track.xyz, np.float64))
+            for k in keep:
+                track_of.append(t)
+                view_of.append(int(track.view_indices[k]))
+                pixels.append(np.asarray(track.pixels[k], np.float64))
+        n = len(track_of)
+        self.xyz = torch.tensor(np.array(xyz).reshape(-1, 3), dtype=torch.float32, device=device)  # [T, 3]
+        self.track = torch.tensor(track_of, dtype=torch.int64, device=device)  # [E]
+        self.view = torch.tensor(view_of, dtype=torch.int64, device=device)  # [E]
+        self.pixels = torch.tensor(np.array(pixels).reshape(-1, 2), dtype=torch.float32, device=device)  # [E, 2]
+        observed = torch.zeros(n, 3, dtype=torch.float32, device=device)
+        for v in sorted(set(view_of)):
+            rows = (self.view == v).nonzero().flatten()
+            image = torch.from_numpy(np.ascontiguousarray(dataset.images[v])).to(device)
+            observed[rows] = sample_bilinear(image, self.pixels[rows])
+        self.observed = observed  # [E, 3] I_v(x), read once from the photos
+        # [T, L] element ids of each track (−1 pads): the batch gathers its anchors' other views from here
+        counts = torch.bincount(self.track, minlength=len(xyz)) if n else torch.zeros(0, dtype=torch.int64)
+        width = int(counts.max()) if n else 0
+        table = torch.full((len(xyz), width), -1, dtype=torch.int64, device=device)
+        order = torch.argsort(self.track, stable=True)
+        starts = torch.cumsum(counts, 0) - counts
+        slot = torch.arange(n, device=device) - starts.to(device)[self.track[order]]
+        table[self.track[order], slot] = order
+        self.table = table
+        self.by_view = {v: (self.view == v).nonzero().flatten() for v in sorted(train)}
+        self.clean = torch.zeros(n, 3, device=device)
+        self.trans = torch.zeros(n, 3, device=device)
+        self.scatter = torch.zeros(n, 3, device=device)
+        self.cached = torch.zeros(n, dtype=torch.bool, device=device)
+
+    def __len__(self) -> int:
+        return int(self.track.shape[0])
+
+
+class _DepthCache:
+    """A min-pooled depth map of each training view from its last render (∞ where nothing was hit)."""
+
+    def __init__(self, dataset, train_views: list[int], cell_target: int, device: torch.device):
+        self.views = [int(v) for v in train_views]
+        self.slot = {v: k for k, v in enumerate(self.views)}
+        cams = [camera_from_view(dataset.views[v], device) for v in self.views]
+        self.viewmats = torch.stack([c.viewmat for c in cams])  # [V, 4, 4]
+        self.Ks = torch.stack([c.K for c in cams])  # [V, 3, 3]
+        self.centers = torch.stack([c.center for c in cams])  # [V, 3]
+        sizes = [(int(c.height), int(c.width)) for c in cams]
+        self.stride = [max(1, -(-max(h, w) // cell_target)) for h, w in sizes]
+        cells = [(-(-h // s), -(-w // s)) for (h, w), s in zip(sizes, self.stride)]
+        self.sizes = torch.tensor(sizes, device=device)  # [V, 2] (H, W)
+        self.cells = torch.tensor(cells, device=device)  # [V, 2]
+        self.strides = torch.tensor(self.stride, dtype=torch.float32, device=device)  # [V]
+        hc, wc = max(c[0] for c in cells), max(c[1] for c in cells)
+        self.depth = torch.full((len(self.views), hc, wc), float("inf"), device=device)  # [V, hc, wc]
+        self.cached = torch.zeros(len(self.views), dtype=torch.bool, device=device)
+
+    def store(self, view: int, depth: Tensor) -> None:  # depth [H, W, 1], 0 where nothing was hit
+        k = self.slot[view]
+        d = depth.detach()[..., 0].float()
+        d = torch.where(d > 0, d, torch.full_like(d, float("inf")))
+        s = self.stride[k]
+        pooled = -torch.nn.functional.max_pool2d(-d[None, None], kernel_size=s, stride=s, ceil_mode=True)[0, 0]
+        self.depth[k] = float("inf")
+        self.depth[k, :pooled.shape[0], :pooled.shape[1]] = pooled
+        self.cached[k] = True
+
+    def in_front(self, points: Tensor) -> Tensor:  # [P, 3] world -> [P, V] bool
+        """Whether each point projects into each cached view in front of that view's surface."""
+        local = torch.einsum("vij,pj->pvi", self.viewmats[:, :3, :3], points) + self.viewmats[:, :3, 3]
+        z = local[..., 2]
+        zs = z.clamp_min(1e-6)
+        u = self.Ks[:, 0, 0] * local[..., 0] / zs + self.Ks[:, 0, 2]
+        v = self.Ks[:, 1, 1] * local[..., 1] / zs + self.Ks[:, 1, 2]
+        h, w = self.sizes[:, 0].float(), self.sizes[:, 1].float()
+        inside = (z > 1e-3) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        iu = (u.clamp(0, None) / self.strides).long().clamp(max=self.cells[:, 1] - 1)
+        iv = (v.clamp(0, None) / self.strides).long().clamp(max=self.cells[:, 0] - 1)
+        slots = torch.arange(len(self.views), device=points.device).expand_as(iu)
+        surface = self.depth[slots, iv, iu]
+        return inside & (z < surface) & self.cached
+
+
+class FullModel(HybridModel):
+    name = "full"
+
+    def __init__(self, params, extent, lrs, medium, config: MediumConfig, init, consistency: ConsistencyConfig,
+                 seed: int = 0):
+        super().__init__(params, extent, lrs, medium, config, init)
+        self.consistency = consistency
+        self.generator = torch.Generator().manual_seed(int(seed) + 2)  # the terms' own draws, not the loop's
+        self.anchors: _Anchors | None = None
+        self.depths: _DepthCache | None = None
+        self.cameras: dict[int, Camera] = {}
+
+    def attach(self, dataset, train_views: list[int]) -> None:
+        device = self.medium.params["grid"].device
+        cfg = self.consistency
+        self.cameras = {int(v): camera_from_view(dataset.views[v], device) for v in train_views}
+        if cfg.haze_lines:
+            self.anchors = _Anchors(dataset, train_views, device)
+        if cfg.microflake:
+            self.depths = _DepthCache(dataset, train_views, cfg.depth_cache_px, device)
+
+    def render(self, camera: Camera, *, sh_degree: int, backend: str = "auto", components: bool = False) -> Render:
+        if components:
+            return self._render(camera, sh_degree, backend, "components")
+        cfg = self.consistency
+        return self._render(camera, sh_degree, backend, "terms" if cfg.haze_lines or cfg.frequency else "train")
+
+    def regularizers(self, render: Render, view: int) -> dict[str, tuple[float, Tensor]]:
+        from ..losses.frequency import frequency_loss
+
+        terms = super().regularizers(render, view)
+        cfg = self.consistency
+        if (cfg.haze_lines or cfg.microflake) and view not in self.cameras:
+            raise RuntimeError(f"view {view} is not a training view of this model (attach() first)")
+        if cfg.haze_lines:
+            terms["hl"] = (cfg.lambda_hl, self._haze_lines(render, view))
+        if cfg.microflake:
+            terms["mf"] = (cfg.lambda_mf, self._microflake(render, view))
+        if cfg.frequency:
+            terms["fr"] = (cfg.lambda_fr, frequency_loss(render.surface, render.medium, cfg.fr_cutoff))
+        return terms
+
+    def _haze_lines(self, render: Render, view: int) -> Tensor:
+        from ..losses.hazelines import haze_line_loss
+
+        a = self.anchors
+        elems = a.by_view.get(view)
+        if elems is None or len(elems) == 0:
+            return render.clean.sum() * 0
+        clean_now = sample_bilinear(render.clean, a.pixels[elems])  # [e, 3]
+        with self.medium_autocast():
+            med = render.medium_view.lookup(a.xyz[a.track[elems]])
+        trans_now = med.trans_direct.float()
+        scatter_now = med.scatter.float()
+        batch = torch.arange(len(elems), device=elems.device)
+        if len(elems) > self.consistency.hl_batch:
+            batch = torch.randperm(len(elems), generator=self.generator)[:self.consistency.hl_batch].to(elems.device)
+        rows = a.table[a.track[elems[batch]]]  # [B, L]
+        present = rows >= 0
+        rows_safe = rows.clamp_min(0)
+        current = rows == elems[batch][:, None]
+        valid = present & (a.cached[rows_safe] | current)
+
+        def merged(now: Tensor, cache: Tensor) -> Tensor:
+            return torch.where(current[..., None], now[batch][:, None, :], cache[rows_safe])
+
+        loss = haze_line_loss(a.observed[rows_safe], merged(clean_now, a.clean), merged(trans_now, a.trans),
+                              merged(scatter_now, a.scatter), valid)
+        # refresh the cache after the term is built (gathers above copied what they read)
+        a.clean[elems] = clean_now.detach()
+        a.trans[elems] = trans_now.detach()
+        a.scatter[elems] = scatter_now.detach()
+        a.cached[elems] = True
+        return loss
+
+    def _microflake(self, render: Render, view: int) -> Tensor:
+        from ..losses.microflake import microflake_consistency
+
+        cache, camera = self.depths, self.cameras[view]
+        depth = render.depth.detach()[..., 0]
+        hit = (depth > 0).flatten().nonzero().flatten()
+        field = self.medium
+        if len(hit) == 0:
+            cache.store(view, render.depth)
+            return field.params["grid"].sum() * 0
+        g = self.generator
+        count = self.consistency.mf_points
+        pick = hit[torch.randint(len(hit), (count,), generator=g).to(hit.device)]
+        jitter = torch.rand(count, 2, generator=g).to(depth.device)
+        fraction = torch.rand(count, generator=g).to(depth.device)
+        w = int(camera.width)
+        u = (pick % w).float() + jitter[:, 0]
+        v = torch.div(pick, w, rounding_mode="floor").float() + jitter[:, 1]
+        fx, fy, cx, cy = camera.intrinsics
+        z = fraction * depth.flatten()[pick]
+        local = torch.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], dim=-1)
+        rot, t = camera.viewmat[:3, :3], camera.viewmat[:3, 3]
+        points = (local - t) @ rot  # Rᵀ (x_c − t)
+        seen = cache.in_front(points)  # [P, V]
+        seen[:, cache.slot[view]] = True  # in front of the rendered surface by construction
+        point = field.query(points)
+        omega_out = cache.centers[None] - points[:, None]  # [P, V, 3] toward each camera
+        omega_out = omega_out / omega_out.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        num_views = omega_out.shape[1]
+
+        def per_view(x: Tensor) -> Tensor:
+            return x[:, None, :].expand(-1, num_views, -1).reshape(-1, x.shape[-1])
+
+        phase = sggx_phase(per_view(point.sggx_log_scales), per_view(point.sggx_quats), field.sun_direction,
+                           omega_out.reshape(-1, 3)).view(count, num_views)
+        radiance = point.albedo[:, None, :] * (field.ambient + field.sun_radiance * phase[..., None])
+        loss = microflake_consistency(radiance, seen)
+        cache.store(view, render.depth)
+        return loss
+
+    # ---- checkpoints ----
+    def state_dict(self) -> dict:
+        state = super().state_dict()
+        extra = {"generator": self.generator.get_state()}
+        if self.anchors is not None:
+            a = self.anchors
+            extra["anchors"] = {"count": len(a), "clean": a.clean.clone(), "trans": a.trans.clone(),
+                                "scatter": a.scatter.clone(), "cached": a.cached.clone()}
+        if self.depths is not None:
+            extra["depths"] = {"depth": self.depths.depth.clone(), "cached": self.depths.cached.clone()}
+        state["consistency"] = extra
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        super().load_state_dict(state)
+        extra = state.get("consistency")
+        if extra is None:
+            return
+        self.generator.set_state(extra["generator"])
+        if self.anchors is not None and "anchors" in extra:
+            a, saved = self.anchors, extra["anchors"]
+            if int(saved["count"]) != len(a):
+                raise ValueError(f"checkpoint has {saved['count']} haze-line anchors, this dataset {len(a)}")
+            for k in ("clean", "trans", "scatter", "cached"):
+                setattr(a, k, saved[k].to(a.track.device).clone())
+        if self.depths is not None and "depths" in extra:
+            d = extra["depths"]
+            if tuple(d["depth"].shape) != tuple(self.depths.depth.shape):
+                raise ValueError("checkpoint's depth cache does not match these views")
+            self.depths.depth = d["depth"].to(self.depths.depth.device).clone()
+            self.depths.cached = d["cached"].to(self.depths.depth.device).clone()
+
+
+def build_full(init, dataset, cfg) -> FullModel:
+    from .hybrid import build_hybrid
+
+    return build_hybrid(init, dataset, cfg, model_class=FullModel, consistency=cfg.consistency, seed=cfg.seed)
+
+
+__all__ = ["ConsistencyConfig", "FullModel", "TERMS", "build_full"]
