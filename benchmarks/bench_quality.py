@@ -1,13 +1,19 @@
-"""Medium separation on the sample scenes: `hybrid` against `3dgs`, same poses, steps and seed (issue #7).
+"""Quality on the sample scenes: 3dgs, hybrid and full, same poses, steps and seed (issues #7 and #8).
 
-    .venv/bin/python benchmarks/bench_quality.py [--scenes fog,underwater] [--steps 2000] [--threads 2]
+    .venv/bin/python benchmarks/bench_quality.py [--scenes fog,underwater] [--models 3dgs,hybrid,full]
+                                                 [--steps 2000] [--threads 2]
 
-Each scene is imported with its true poses (calibrate --colmap, seed) into a temporary workspace; both
+Each scene is imported with its true poses (calibrate --colmap, seed) into a temporary workspace; the
 models train for --steps with the same seed; each is scored on the test views against the scene's ground
-truth (`pipelines.evaluate.ground_truth_scores`). One JSON line per model and scene, then one summary
-line per scene with the issue's bars: hybrid's clean PSNR ≥ 3dgs's + 8 dB, its depth AbsRel below
-3dgs's, its airlight within 0.05 (max over channels) of the truth, its foggy test PSNR no more than
-0.5 dB below 3dgs's. The reference measured in the same run is the 3dgs row.
+truth (`pipelines.evaluate.ground_truth_scores`) and with the cross-view consistency metrics of SPEC §6
+(`pipelines.evaluate.consistency_scores`: ΔPSNR, colour and depth variance at the SfM anchors). One JSON
+line per model and scene, then summary lines per scene:
+
+- ``quality_summary`` (hybrid against the 3dgs reference, issue #7): hybrid's clean PSNR ≥ 3dgs's + 8 dB,
+  its depth AbsRel below 3dgs's, its airlight within 0.05 (max over channels) of the truth, its foggy test
+  PSNR no more than 0.5 dB below 3dgs's;
+- ``consistency_summary`` (full against the hybrid reference, issue #8): colour and depth variance at least
+  10 % lower, ΔPSNR no worse, test PSNR and clean PSNR no more than 0.1 dB lower.
 """
 
 from __future__ import annotations
@@ -30,7 +36,7 @@ from bench_train import import_scene  # noqa: E402  (calibrate --colmap + seed, 
 
 def train_and_score(work: Path, scene: Path, model: str, medium: str | None, steps: int, seed: int,
                     threads: int) -> dict:
-    from pipelines.evaluate import ground_truth_scores
+    from pipelines.evaluate import consistency_scores, ground_truth_scores
     from pipelines.model.hybrid import MediumConfig
     from pipelines.train import TrainConfig, load_run, run, sh_degree_at
 
@@ -43,15 +49,46 @@ def train_and_score(work: Path, scene: Path, model: str, medium: str | None, ste
     degree = sh_degree_at(step, cfg.sh_degree_interval, cfg.max_sh_degree)
     scores = ground_truth_scores(trained, dataset, scene / "gt", dataset.split("test"), sh_degree=degree,
                                  backend="cpu")
+    scores.update(consistency_scores(trained, dataset, dataset.split("test"), sh_degree=degree, backend="cpu"))
     manifest = json.loads((run_dir / "manifest.json").read_text())
     return {"bench": "quality", "scene": scene.name, "model": model, "medium": medium, "steps": steps, "seed": seed,
             "threads": threads, "train_wall_s": round(wall, 1), "num_gaussians": manifest["result"]["num_gaussians"],
-            **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in scores.items()}}
+            **{k: (float(f"{v:.5g}") if isinstance(v, float) else v) for k, v in scores.items()}}
+
+
+def medium_bars(ref: dict, hyb: dict) -> dict:
+    """Issue #7: hybrid against 3dgs."""
+    return {
+        "clean_psnr_gain_db": round(hyb["gt_clean_psnr"] - ref["gt_clean_psnr"], 3),
+        "clean_psnr_gain_ok": hyb["gt_clean_psnr"] >= ref["gt_clean_psnr"] + 8.0,
+        "depth_absrel_ok": (hyb["gt_depth_absrel"] is not None and ref["gt_depth_absrel"] is not None
+                            and hyb["gt_depth_absrel"] < ref["gt_depth_absrel"]),
+        "airlight_ok": hyb.get("airlight_err_max") is not None and hyb["airlight_err_max"] <= 0.05,
+        "test_psnr_drop_db": round(ref["test_psnr"] - hyb["test_psnr"], 3),
+        "test_psnr_ok": hyb["test_psnr"] >= ref["test_psnr"] - 0.5,
+    }
+
+
+def consistency_bars(hyb: dict, full: dict) -> dict:
+    """Issue #8: full against hybrid (relative changes: negative is better for the variances)."""
+    change = {k: round(full[k] / hyb[k] - 1, 4) for k in ("color_variance", "depth_variance", "delta_psnr")}
+    return {
+        "color_variance_change": change["color_variance"], "color_variance_ok": change["color_variance"] <= -0.10,
+        "depth_variance_change": change["depth_variance"], "depth_variance_ok": change["depth_variance"] <= -0.10,
+        "delta_psnr_change": change["delta_psnr"], "delta_psnr_ok": full["delta_psnr"] <= hyb["delta_psnr"],
+        "test_psnr_diff_db": round(full["test_psnr"] - hyb["test_psnr"], 3),
+        "test_psnr_ok": full["test_psnr"] >= hyb["test_psnr"] - 0.1,
+        "clean_psnr_diff_db": round(full["gt_clean_psnr"] - hyb["gt_clean_psnr"], 3),
+        "clean_psnr_ok": full["gt_clean_psnr"] >= hyb["gt_clean_psnr"] - 0.1,
+        "clean_psnr_surfaces_diff_db": round(full["gt_clean_psnr_surfaces"] - hyb["gt_clean_psnr_surfaces"], 3),
+        "depth_absrel_diff": round(full["gt_depth_absrel"] - hyb["gt_depth_absrel"], 4),
+    }
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", default="fog,underwater")
+    parser.add_argument("--models", default="3dgs,hybrid,full")
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2)
@@ -62,21 +99,16 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:
             work = import_scene(scene, Path(tmp) / "work")
             rows = {}
-            for model, medium in (("3dgs", None), ("hybrid", MEDIUM[name])):
+            for model in args.models.split(","):
+                medium = None if model == "3dgs" else MEDIUM[name]
                 rows[model] = train_and_score(work, scene, model, medium, args.steps, args.seed, args.threads)
                 print(json.dumps(rows[model]), flush=True)
-        ref, hyb = rows["3dgs"], rows["hybrid"]
-        bars = {
-            "clean_psnr_gain_db": round(hyb["gt_clean_psnr"] - ref["gt_clean_psnr"], 3),
-            "clean_psnr_gain_ok": hyb["gt_clean_psnr"] >= ref["gt_clean_psnr"] + 8.0,
-            "depth_absrel_ok": (hyb["gt_depth_absrel"] is not None and ref["gt_depth_absrel"] is not None
-                                and hyb["gt_depth_absrel"] < ref["gt_depth_absrel"]),
-            "airlight_ok": hyb.get("airlight_err_max") is not None and hyb["airlight_err_max"] <= 0.05,
-            "test_psnr_drop_db": round(ref["test_psnr"] - hyb["test_psnr"], 3),
-            "test_psnr_ok": hyb["test_psnr"] >= ref["test_psnr"] - 0.5,
-        }
-        print(json.dumps({"bench": "quality_summary", "scene": name, "steps": args.steps, **bars,
-                          "passes": all(v for k, v in bars.items() if k.endswith("_ok"))}), flush=True)
+        for bench, (ref, new), bars in (("quality_summary", ("3dgs", "hybrid"), medium_bars),
+                                        ("consistency_summary", ("hybrid", "full"), consistency_bars)):
+            if ref in rows and new in rows:
+                result = bars(rows[ref], rows[new])
+                print(json.dumps({"bench": bench, "scene": name, "steps": args.steps, "reference": ref, **result,
+                                  "passes": all(v for k, v in result.items() if k.endswith("_ok"))}), flush=True)
 
 
 if __name__ == "__main__":

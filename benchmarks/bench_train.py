@@ -7,7 +7,9 @@
 --model hybrid: 3dgs and hybrid are trained one after the other on the same imported scene, each in a
 fresh process (so that each reports its own peak RSS), and the line gives both rates and
 ``step_time_ratio`` = hybrid's seconds per step ÷ 3dgs's (the goal: ≤ 1.5 on the CPU) and hybrid's peak
-RSS (the goal: < 1.5 GB).
+RSS (the goal: < 1.5 GB). --model full does the same against hybrid: the three consistency terms may add
+at most 10 % to the step time (goal ratio ≤ 1.10). --repeats N interleaves N runs of each and keeps each
+model's fastest.
 
 Speed: the scene is imported (calibrate --colmap, seed) into a temporary workspace, trained for --steps
 with the default schedule for that many steps, and iterations/s are measured over the logged steps
@@ -101,21 +103,31 @@ def one_model(args) -> dict:
             "num_gaussians_end": rows[-1]["num_gaussians"], "test_psnr": round(manifest["result"]["test_psnr"], 3)}
 
 
+# --model X is timed against REFERENCE[X], with the goal on X's seconds per step ÷ the reference's
+REFERENCE = {"hybrid": ("3dgs", 1.5), "full": ("hybrid", 1.10)}
+
+
 def compare_models(args) -> dict:
+    reference, goal = REFERENCE.get(args.model, ("3dgs", 1.5))
     with tempfile.TemporaryDirectory() as tmp:
         work = import_scene(args.scene.resolve(), Path(tmp) / "work")
-        results = {}
-        for model in ("3dgs", args.model):
-            out = subprocess.run([sys.executable, __file__, "--single", model, "--work", str(work), "--steps",
-                                  str(args.steps), "--threads", str(args.threads), "--backend", args.backend],
-                                 check=True, capture_output=True, text=True)
-            results[model] = json.loads(out.stdout.strip().splitlines()[-1])
-    ref, new = results["3dgs"], results[args.model]
+        runs: dict[str, list[dict]] = {reference: [], args.model: []}
+        for _ in range(args.repeats):  # interleaved, so that drifts of a shared machine hit both alike
+            for model in (reference, args.model):
+                out = subprocess.run([sys.executable, __file__, "--single", model, "--work", str(work), "--steps",
+                                      str(args.steps), "--threads", str(args.threads), "--backend", args.backend],
+                                     check=True, capture_output=True, text=True)
+                runs[model].append(json.loads(out.stdout.strip().splitlines()[-1]))
+    # the fastest of each model's repeats: noise on a shared machine only ever slows a run down
+    results = {m: max(r, key=lambda row: row["iters_per_s"]) for m, r in runs.items()}
+    ref, new = results[reference], results[args.model]
+    ratio = ref["iters_per_s"] / new["iters_per_s"]
     return {"bench": "train_speed_models", "scene": str(args.scene), "backend": args.backend, "threads": args.threads,
-            "steps": args.steps, "models": results,
-            "step_time_ratio": round(ref["iters_per_s"] / new["iters_per_s"], 3),
-            "goal_step_time_ratio": 1.5, f"{args.model}_peak_rss_mb": new["peak_rss_mb"], "goal_peak_rss_mb": 1536,
-            "passes": bool(ref["iters_per_s"] / new["iters_per_s"] <= 1.5 and new["peak_rss_mb"] < 1536)}
+            "steps": args.steps, "repeats": args.repeats, "reference": reference, "models": results,
+            "all_iters_per_s": {m: [row["iters_per_s"] for row in r] for m, r in runs.items()},
+            "step_time_ratio": round(ratio, 3), "goal_step_time_ratio": goal,
+            f"{args.model}_peak_rss_mb": new["peak_rss_mb"], "goal_peak_rss_mb": 1536,
+            "passes": bool(ratio <= goal and new["peak_rss_mb"] < 1536)}
 
 
 def quality(args) -> dict:
@@ -141,7 +153,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--backend", default="cpu")
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--model", default="3dgs", help="hybrid: time hybrid against 3dgs in the same run")
+    parser.add_argument("--model", default="3dgs",
+                        help="hybrid: time hybrid against 3dgs; full: full against hybrid (in the same run)")
+    parser.add_argument("--repeats", type=int, default=1, help="interleaved runs of each model (the fastest counts)")
     parser.add_argument("--single", default=None, help=argparse.SUPPRESS)  # internal: one model, one process
     parser.add_argument("--work", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--quality", action="store_true", help="run the clear-scene quality bar instead")

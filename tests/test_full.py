@@ -137,7 +137,7 @@ def test_full_nan_stop_then_resume_equals_uninterrupted(tracked_fog, tmp_path):
     strip = lambda p: [{k: v for k, v in r.items() if k != "elapsed_s"} for r in _rows(p)]
     assert strip(reference) == strip(work / "train" / "full")
     saved = _final(reference)["consistency"]
-    assert bool(saved["anchors"]["cached"].any()) and bool(saved["depths"]["cached"].any())
+    assert bool((saved["anchors"]["values"][:, 12] > 0).any()) and bool(saved["depths"]["cached"].any())
 
 
 def test_haze_line_batch_uses_the_render_for_its_view_and_the_cache_for_the_others(tracked_fog):

@@ -54,8 +54,8 @@ class ConsistencyConfig:
     lambda_hl: float = 1.0  # SPEC §3
     lambda_mf: float = 0.5
     lambda_fr: float = 0.1
-    hl_batch: int = 512  # anchors of the rendered view per step
-    mf_points: int = 256  # medium points per step
+    hl_batch: int = 128  # anchors of the rendered view per step
+    mf_points: int = 128  # medium points per step
     fr_cutoff: float = 0.05  # radial frequency r_c, cycles per pixel
     depth_cache_px: int = 64  # cached depth of each view: about this many cells on its long side
 
@@ -95,12 +95,11 @@ class _Anchors:
         self.track = torch.tensor(track_of, dtype=torch.int64, device=device)  # [E]
         self.view = torch.tensor(view_of, dtype=torch.int64, device=device)  # [E]
         self.pixels = torch.tensor(np.array(pixels).reshape(-1, 2), dtype=torch.float32, device=device)  # [E, 2]
-        observed = torch.zeros(n, 3, dtype=torch.float32, device=device)
+        observed = torch.zeros(n, 3, dtype=torch.float32, device=device)  # I_v(x), read once from the photos
         for v in sorted(set(view_of)):
             rows = (self.view == v).nonzero().flatten()
             image = torch.from_numpy(np.ascontiguousarray(dataset.images[v])).to(device)
             observed[rows] = sample_bilinear(image, self.pixels[rows])
-        self.observed = observed  # [E, 3] I_v(x), read once from the photos
         # [T, L] element ids of each track (−1 pads): the batch gathers its anchors' other views from here
         counts = torch.bincount(self.track, minlength=len(xyz)) if n else torch.zeros(0, dtype=torch.int64)
         width = int(counts.max()) if n else 0
@@ -111,10 +110,13 @@ class _Anchors:
         table[self.track[order], slot] = order
         self.table = table
         self.by_view = {v: (self.view == v).nonzero().flatten() for v in sorted(train)}
-        self.clean = torch.zeros(n, 3, device=device)
-        self.trans = torch.zeros(n, 3, device=device)
-        self.scatter = torch.zeros(n, 3, device=device)
-        self.cached = torch.zeros(n, dtype=torch.bool, device=device)
+        # per element, one row so that a batch is one gather: I (3, fixed), then the cache of the element's
+        # last render: Ĵ (3), τ (3), S (3), and 1 once it was rendered
+        self.values = torch.cat([observed, torch.zeros(n, 10, device=device)], dim=1)  # [E, 13]
+
+    @property
+    def cached(self) -> Tensor:  # [E] bool
+        return self.values[:, 12] > 0
 
     def __len__(self) -> int:
         return int(self.track.shape[0])
@@ -218,27 +220,20 @@ class FullModel(HybridModel):
         clean_now = sample_bilinear(render.clean, a.pixels[elems])  # [e, 3]
         with self.medium_autocast():
             med = render.medium_view.lookup(a.xyz[a.track[elems]])
-        trans_now = med.trans_direct.float()
-        scatter_now = med.scatter.float()
+        now = torch.cat([clean_now, med.trans_direct.float(), med.scatter.float()], dim=-1)  # [e, 9]
         batch = torch.arange(len(elems), device=elems.device)
         if len(elems) > self.consistency.hl_batch:
             batch = torch.randperm(len(elems), generator=self.generator)[:self.consistency.hl_batch].to(elems.device)
         rows = a.table[a.track[elems[batch]]]  # [B, L]
-        present = rows >= 0
-        rows_safe = rows.clamp_min(0)
+        b, width = rows.shape
+        stored = a.values.index_select(0, rows.clamp_min(0).flatten()).view(b, width, 13)
         current = rows == elems[batch][:, None]
-        valid = present & (a.cached[rows_safe] | current)
-
-        def merged(now: Tensor, cache: Tensor) -> Tensor:
-            return torch.where(current[..., None], now[batch][:, None, :], cache[rows_safe])
-
-        loss = haze_line_loss(a.observed[rows_safe], merged(clean_now, a.clean), merged(trans_now, a.trans),
-                              merged(scatter_now, a.scatter), valid)
-        # refresh the cache after the term is built (gathers above copied what they read)
-        a.clean[elems] = clean_now.detach()
-        a.trans[elems] = trans_now.detach()
-        a.scatter[elems] = scatter_now.detach()
-        a.cached[elems] = True
+        valid = (rows >= 0) & ((stored[..., 12] > 0) | current)
+        merged = torch.where(current[..., None], now[batch][:, None, :], stored[..., 3:12])
+        loss = haze_line_loss(stored[..., 0:3], merged[..., 0:3], merged[..., 3:6], merged[..., 6:9], valid)
+        # refresh the cache after the term is built (the gather above copied what it read)
+        a.values[elems, 3:12] = now.detach()
+        a.values[elems, 12] = 1.0
         return loss
 
     def _microflake(self, render: Render, view: int) -> Tensor:
@@ -269,13 +264,8 @@ class FullModel(HybridModel):
         point = field.query(points)
         omega_out = cache.centers[None] - points[:, None]  # [P, V, 3] toward each camera
         omega_out = omega_out / omega_out.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        num_views = omega_out.shape[1]
-
-        def per_view(x: Tensor) -> Tensor:
-            return x[:, None, :].expand(-1, num_views, -1).reshape(-1, x.shape[-1])
-
-        phase = sggx_phase(per_view(point.sggx_log_scales), per_view(point.sggx_quats), field.sun_direction,
-                           omega_out.reshape(-1, 3)).view(count, num_views)
+        phase = sggx_phase(point.sggx_log_scales[:, None], point.sggx_quats[:, None], field.sun_direction,
+                           omega_out)  # [P, V]
         radiance = point.albedo[:, None, :] * (field.ambient + field.sun_radiance * phase[..., None])
         loss = microflake_consistency(radiance, seen)
         cache.store(view, render.depth)
@@ -287,8 +277,7 @@ class FullModel(HybridModel):
         extra = {"generator": self.generator.get_state()}
         if self.anchors is not None:
             a = self.anchors
-            extra["anchors"] = {"count": len(a), "clean": a.clean.clone(), "trans": a.trans.clone(),
-                                "scatter": a.scatter.clone(), "cached": a.cached.clone()}
+            extra["anchors"] = {"count": len(a), "values": a.values.clone()}
         if self.depths is not None:
             extra["depths"] = {"depth": self.depths.depth.clone(), "cached": self.depths.cached.clone()}
         state["consistency"] = extra
@@ -304,8 +293,7 @@ class FullModel(HybridModel):
             a, saved = self.anchors, extra["anchors"]
             if int(saved["count"]) != len(a):
                 raise ValueError(f"checkpoint has {saved['count']} haze-line anchors, this dataset {len(a)}")
-            for k in ("clean", "trans", "scatter", "cached"):
-                setattr(a, k, saved[k].to(a.track.device).clone())
+            a.values = saved["values"].to(a.track.device).clone()
         if self.depths is not None and "depths" in extra:
             d = extra["depths"]
             if tuple(d["depth"].shape) != tuple(self.depths.depth.shape):

@@ -87,9 +87,10 @@ def trilinear(
     return (weights[..., None] * gathered).sum(1)
 
 
-def _rotate_inverse(quats_unit: Tensor, vectors: Tensor) -> Tensor:  # [P, 4], [P, 3] -> Rᵀ v [P, 3]
-    """Rotate by the conjugate quaternion: Rᵀ v = v + 2 u × (u × v − w v), q = (w, u)."""
-    w, u = quats_unit[:, :1], quats_unit[:, 1:]
+def _rotate_inverse(quats_unit: Tensor, vectors: Tensor) -> Tensor:  # [..., 4], [..., 3] -> Rᵀ v [..., 3]
+    """Rotate by the conjugate quaternion: Rᵀ v = v + 2 u × (u × v − w v), q = (w, u); shapes broadcast."""
+    w, u = quats_unit[..., :1], quats_unit[..., 1:]
+    u, vectors = torch.broadcast_tensors(u, vectors)
     inner = torch.cross(u, vectors, dim=-1) - w * vectors
     return vectors + 2 * torch.cross(u, inner, dim=-1)
 
@@ -111,27 +112,29 @@ def sggx_matrix(log_scales: Tensor, quats: Tensor) -> Tensor:  # [P, 3], [P, 4] 
 
 
 def sggx_phase(
-    log_scales: Tensor,  # [P, 3]
-    quats: Tensor,  # [P, 4]
-    omega_in: Tensor,  # [P, 3] or [3], unit, toward the light
-    omega_out: Tensor,  # [P, 3], unit, toward the camera
-) -> Tensor:  # [P]
+    log_scales: Tensor,  # [..., 3]
+    quats: Tensor,  # [..., 4]
+    omega_in: Tensor,  # [..., 3], unit, toward the light
+    omega_out: Tensor,  # [..., 3], unit, toward the camera
+) -> Tensor:  # [...] (the broadcast shape)
     """SGGX specular microflake phase function f_p(ω_i → ω_o) = D(ω_h) / (4 σ(ω_i)) (Heitz et al. 2015).
 
     Evaluated in the frame of S's eigenvectors: with l = Rᵀω and s = exp(log_scales),
     σ(ω) = sqrt(Σ s_k l_k²), mᵀ S⁻¹ m = Σ l_k² / s_k, det S = Π s_k. Isotropic S gives 1 / (4π).
     Where ω_i = −ω_o (ω_h undefined) a fixed direction perpendicular to ω_i stands in for ω_h.
+    Leading shapes broadcast, and σ(ω_i) is computed at the shape of (S, ω_i) alone: P microflake
+    matrices seen from V cameras under one light, [P, 1, ·] against [P, V, 3], rotate ω_i P times, not P·V.
     """
     q = _unit(quats)
     scales = torch.exp(log_scales)
-    omega_in = omega_in.expand_as(omega_out)
     raw_half = omega_in + omega_out
     degenerate = (raw_half * raw_half).sum(-1, keepdim=True) < 1e-12
     if bool(degenerate.any()):  # looking straight into the light: any m ⊥ ω_i is a limit; take one
-        axis = torch.where(omega_in[:, :1].abs() < 0.9, torch.tensor([1.0, 0.0, 0.0], dtype=omega_in.dtype,
-                                                                      device=omega_in.device),
-                           torch.tensor([0.0, 1.0, 0.0], dtype=omega_in.dtype, device=omega_in.device))
-        raw_half = torch.where(degenerate, torch.cross(omega_in, axis, dim=-1), raw_half)
+        omega_b = omega_in.expand_as(raw_half)
+        x_axis = torch.tensor([1.0, 0.0, 0.0], dtype=omega_b.dtype, device=omega_b.device)
+        y_axis = torch.tensor([0.0, 1.0, 0.0], dtype=omega_b.dtype, device=omega_b.device)
+        axis = torch.where(omega_b[..., :1].abs() < 0.9, x_axis, y_axis)
+        raw_half = torch.where(degenerate, torch.cross(omega_b, axis, dim=-1), raw_half)
     half = _unit(raw_half)
     local_h = _rotate_inverse(q, half)  # Rᵀ m
     local_i = _rotate_inverse(q, omega_in)

@@ -64,8 +64,8 @@ def _model_names() -> list[str]:
 @click.option("--lambda-hl", type=float, default=None, help="Weight of L_HL in full [1.0].")
 @click.option("--lambda-mf", type=float, default=None, help="Weight of L_MF in full [0.5].")
 @click.option("--lambda-fr", type=float, default=None, help="Weight of L_FR in full [0.1].")
-@click.option("--hl-batch", type=int, default=None, help="Haze-line anchors of the rendered view per step [512].")
-@click.option("--mf-points", type=int, default=None, help="Medium points per step for L_MF [256].")
+@click.option("--hl-batch", type=int, default=None, help="Haze-line anchors of the rendered view per step [128].")
+@click.option("--mf-points", type=int, default=None, help="Medium points per step for L_MF [128].")
 @click.option("--fr-cutoff", type=float, default=None, help="L_FR's radial cutoff, cycles per pixel [0.05].")
 @click.option("--patience", type=int, default=None,
               help="Early stopping: validation checks without improvement before stopping, counted after "
