@@ -13,11 +13,16 @@ stopped (the checkpoint holds parameters, Adam moments, the lr schedule, the den
 every RNG). Steps count from 1; step s is the s-th optimiser update.
 
 One step: pick a training view (a shuffled pass over the train split, as 3DGS), render it, loss
-0.8·L1 + 0.2·(1 − SSIM) plus the model's own regularisers (``model.regularizers``, each logged), backward,
-density statistics, Adam step, then refine / opacity reset when the schedule says so. The SH degree
-starts at 0 and rises by one every ``sh_degree_interval`` steps. The loop knows no model by name: models
-with a medium add their logged values (``model.log_values``) and files (``model.artifacts``, e.g.
-``medium.json``) through the model interface.
+0.8·L1 + 0.2·(1 − SSIM) plus the model's own terms (``model.regularizers(render, view)`` gives each as
+weight and value: the loss adds weight × value, metrics.jsonl logs the value), backward, density
+statistics, Adam step, then refine / opacity reset when the schedule says so. The SH degree starts at 0
+and rises by one every ``sh_degree_interval`` steps. The loop knows no model by name: a model learns its
+training views through ``model.attach`` and adds its logged values (``model.log_values``) and files
+(``model.artifacts``, e.g. ``medium.json``) through the model interface.
+
+Early stopping (``patience`` > 0, by default from 5000 steps on): ``val_views`` training views are held out
+of training, and the run stops, as if finished, when their photometric loss has not improved for
+``patience`` checks after density control; the manifest's result records where and why.
 """
 
 from __future__ import annotations

@@ -253,6 +253,24 @@ def test_sggx_matrix_is_spd_and_phase_matches_the_matrix_formula():
     torch.testing.assert_close(sggx_phase(log_scales, quats, wi, wo), D / (4 * sigma))
 
 
+def test_sggx_phase_broadcasts_points_against_views():
+    """[P, 1] microflakes against [P, V] view directions give the phase of every (point, view) pair."""
+    g = torch.Generator().manual_seed(3)
+    log_scales = torch.randn(7, 3, generator=g, dtype=torch.float64)
+    quats = torch.randn(7, 4, generator=g, dtype=torch.float64)
+    light = torch.tensor([0.2, 0.9, -0.4], dtype=torch.float64)
+    light = light / light.norm()
+    views = torch.randn(7, 5, 3, generator=g, dtype=torch.float64)
+    views = views / views.norm(dim=-1, keepdim=True)
+    views[2, 3] = -light  # the degenerate half-vector, inside a broadcast batch
+    broadcast = sggx_phase(log_scales[:, None], quats[:, None], light, views)
+    assert broadcast.shape == (7, 5)
+    flat = sggx_phase(log_scales.repeat_interleave(5, 0), quats.repeat_interleave(5, 0), light,
+                      views.reshape(-1, 3))
+    torch.testing.assert_close(broadcast.reshape(-1), flat)
+    assert bool(torch.isfinite(broadcast).all())
+
+
 def test_contraction_is_continuous_and_bounded():
     y = torch.tensor([[0.5, -0.2, 0.1], [1.0, 0.3, 0.0], [1.0 + 1e-9, 0.3, 0.0], [4.0, -8.0, 2.0], [1e9, 0, 0]],
                      dtype=torch.float64)
