@@ -35,7 +35,7 @@ from bench_train import import_scene  # noqa: E402  (calibrate --colmap + seed, 
 
 
 def train_and_score(work: Path, scene: Path, model: str, medium: str | None, steps: int, seed: int,
-                    threads: int) -> dict:
+                    threads: int, consistency=None) -> dict:
     from pipelines.evaluate import consistency_scores, ground_truth_scores
     from pipelines.model.hybrid import MediumConfig
     from pipelines.train import TrainConfig, load_run, run, sh_degree_at
@@ -43,7 +43,8 @@ def train_and_score(work: Path, scene: Path, model: str, medium: str | None, ste
     medium_cfg = MediumConfig(kind=medium) if medium else None
     t0 = time.perf_counter()
     run_dir = run(TrainConfig(work=work, model=model, run_name=model, max_steps=steps, seed=seed, backend="cpu",
-                              num_threads=threads, eval_every=0, checkpoint_every=steps, medium=medium_cfg))
+                              num_threads=threads, eval_every=0, checkpoint_every=steps, medium=medium_cfg,
+                              consistency=consistency if model == "full" else None))
     wall = time.perf_counter() - t0
     trained, dataset, cfg, step = load_run(run_dir)
     degree = sh_degree_at(step, cfg.sh_degree_interval, cfg.max_sh_degree)
@@ -52,7 +53,8 @@ def train_and_score(work: Path, scene: Path, model: str, medium: str | None, ste
     scores.update(consistency_scores(trained, dataset, dataset.split("test"), sh_degree=degree, backend="cpu"))
     manifest = json.loads((run_dir / "manifest.json").read_text())
     return {"bench": "quality", "scene": scene.name, "model": model, "medium": medium, "steps": steps, "seed": seed,
-            "threads": threads, "train_wall_s": round(wall, 1), "num_gaussians": manifest["result"]["num_gaussians"],
+            "threads": threads, "train_wall_s": round(wall, 1),
+            "consistency": manifest["config"].get("consistency"), "num_gaussians": manifest["result"]["num_gaussians"],
             **{k: (float(f"{v:.5g}") if isinstance(v, float) else v) for k, v in scores.items()}}
 
 
@@ -90,10 +92,16 @@ def main() -> None:
     parser.add_argument("--scenes", default="fog,underwater")
     parser.add_argument("--models", default="3dgs,hybrid,full")
     parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--lambda-hl", type=float, default=1.0, help="full's weights (SPEC §3 defaults)")
+    parser.add_argument("--lambda-mf", type=float, default=0.5)
+    parser.add_argument("--lambda-fr", type=float, default=0.1)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    from pipelines.model.full import ConsistencyConfig
+
+    consistency = ConsistencyConfig(lambda_hl=args.lambda_hl, lambda_mf=args.lambda_mf, lambda_fr=args.lambda_fr)
     for name in args.scenes.split(","):
         scene = REPO / "sample_data" / name
         with tempfile.TemporaryDirectory() as tmp:
@@ -101,7 +109,8 @@ def main() -> None:
             rows = {}
             for model in args.models.split(","):
                 medium = None if model == "3dgs" else MEDIUM[name]
-                rows[model] = train_and_score(work, scene, model, medium, args.steps, args.seed, args.threads)
+                rows[model] = train_and_score(work, scene, model, medium, args.steps, args.seed, args.threads,
+                                              consistency)
                 print(json.dumps(rows[model]), flush=True)
         for bench, (ref, new), bars in (("quality_summary", ("3dgs", "hybrid"), medium_bars),
                                         ("consistency_summary", ("hybrid", "full"), consistency_bars)):

@@ -69,7 +69,7 @@ def train(work: Path, steps: int, backend: str, threads: int, eval_every: int = 
     from pipelines.train import TrainConfig, run
 
     t0 = time.perf_counter()
-    run_dir = run(TrainConfig(work=work, model=model, max_steps=steps, backend=backend, num_threads=threads,
+    run_dir = run(TrainConfig(work=work, model=model, max_steps=steps, backend=backend, num_threads=threads, force=True,
                               eval_every=eval_every, checkpoint_every=max(steps, 1), log_every=10))
     wall = time.perf_counter() - t0
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]

@@ -121,6 +121,11 @@ def frequency_loss(
     if surface.shape != medium.shape or surface.dim() != 3:
         raise ValueError(f"surface and medium must both be [H, W, C], got {list(surface.shape)} "
                          f"and {list(medium.shape)}")
-    (surface_low,) = _weighted_energy(surface, cutoff, ("low",))
-    (medium_high,) = _weighted_energy(medium, cutoff, ("high",))
-    return surface_low + medium_high
+    # both images in one transform (one FFT and one backward instead of two)
+    h, w, c = surface.shape
+    both = torch.stack([surface, medium]).float() if surface.dtype in (torch.float16, torch.bfloat16) \
+        else torch.stack([surface, medium])
+    spectrum = torch.fft.rfft2(both.permute(0, 3, 1, 2), norm="ortho")  # [2, C, H, W//2 + 1]
+    tables = _tables(h, w, cutoff, surface.device, spectrum.real.dtype)
+    power = (spectrum.real ** 2 + spectrum.imag ** 2).sum(dim=1)  # [2, H, W//2 + 1], channels summed
+    return ((power[0] * tables["low_weighted"]).sum() + (power[1] * tables["high_weighted"]).sum()) / (h * w * c)

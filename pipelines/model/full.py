@@ -36,7 +36,7 @@ import torch
 from torch import Tensor
 
 from ..raster import Camera
-from ..raster.sampling import sample_bilinear
+from ..raster.sampling import bilinear_taps, gather_taps, sample_bilinear
 from .hybrid import HybridModel, MediumConfig
 from .medium import sggx_phase
 from .registry import Render, camera_from_view
@@ -110,6 +110,13 @@ class _Anchors:
         table[self.track[order], slot] = order
         self.table = table
         self.by_view = {v: (self.view == v).nonzero().flatten() for v in sorted(train)}
+        # fixed per view, so built once: the bilinear taps of its elements' pixels, the rows of their tracks
+        # ([e, L] element ids) and which entry of each row is the view's own element
+        self.taps = {v: bilinear_taps(self.pixels[e], dataset.views[v].height, dataset.views[v].width)
+                     for v, e in self.by_view.items()}
+        self.rows = {v: table[self.track[e]] for v, e in self.by_view.items()}
+        self.own = {v: self.rows[v] == e[:, None] for v, e in self.by_view.items()}
+        self.lattice: dict[int, Tensor] = {}  # anchors' frustum-lattice coordinates per view, on first use
         # per element, one row so that a batch is one gather: I (3, fixed), then the cache of the element's
         # last render: Ĵ (3), τ (3), S (3), and 1 once it was rendered
         self.values = torch.cat([observed, torch.zeros(n, 10, device=device)], dim=1)  # [E, 13]
@@ -132,6 +139,7 @@ class _DepthCache:
         self.viewmats = torch.stack([c.viewmat for c in cams])  # [V, 4, 4]
         self.Ks = torch.stack([c.K for c in cams])  # [V, 3, 3]
         self.centers = torch.stack([c.center for c in cams])  # [V, 3]
+        self.intrinsics = [c.intrinsics for c in cams]  # (fx, fy, cx, cy) as floats, read once
         sizes = [(int(c.height), int(c.width)) for c in cams]
         self.stride = [max(1, -(-max(h, w) // cell_target)) for h, w in sizes]
         cells = [(-(-h // s), -(-w // s)) for (h, w), s in zip(sizes, self.stride)]
@@ -217,17 +225,22 @@ class FullModel(HybridModel):
         elems = a.by_view.get(view)
         if elems is None or len(elems) == 0:
             return render.clean.sum() * 0
-        clean_now = sample_bilinear(render.clean, a.pixels[elems])  # [e, 3]
+        clean_now = gather_taps(render.clean, *a.taps[view])  # [e, 3]
+        medium_view = render.medium_view
         with self.medium_autocast():
-            med = render.medium_view.lookup(a.xyz[a.track[elems]])
+            if hasattr(medium_view, "lattice_coords"):  # frustum lattice: the anchors' coordinates are fixed
+                if view not in a.lattice:
+                    a.lattice[view] = medium_view.lattice_coords(a.xyz[a.track[elems]])
+                med = medium_view.read(a.lattice[view])
+            else:
+                med = medium_view.lookup(a.xyz[a.track[elems]])
         now = torch.cat([clean_now, med.trans_direct.float(), med.scatter.float()], dim=-1)  # [e, 9]
         batch = torch.arange(len(elems), device=elems.device)
         if len(elems) > self.consistency.hl_batch:
             batch = torch.randperm(len(elems), generator=self.generator)[:self.consistency.hl_batch].to(elems.device)
-        rows = a.table[a.track[elems[batch]]]  # [B, L]
+        rows, current = a.rows[view][batch], a.own[view][batch]  # [B, L]
         b, width = rows.shape
         stored = a.values.index_select(0, rows.clamp_min(0).flatten()).view(b, width, 13)
-        current = rows == elems[batch][:, None]
         valid = (rows >= 0) & ((stored[..., 12] > 0) | current)
         merged = torch.where(current[..., None], now[batch][:, None, :], stored[..., 3:12])
         loss = haze_line_loss(stored[..., 0:3], merged[..., 0:3], merged[..., 3:6], merged[..., 6:9], valid)
@@ -241,26 +254,23 @@ class FullModel(HybridModel):
 
         cache, camera = self.depths, self.cameras[view]
         depth = render.depth.detach()[..., 0]
-        hit = (depth > 0).flatten().nonzero().flatten()
         field = self.medium
-        if len(hit) == 0:
-            cache.store(view, render.depth)
-            return field.params["grid"].sum() * 0
         g = self.generator
         count = self.consistency.mf_points
-        pick = hit[torch.randint(len(hit), (count,), generator=g).to(hit.device)]
-        jitter = torch.rand(count, 2, generator=g).to(depth.device)
-        fraction = torch.rand(count, generator=g).to(depth.device)
-        w = int(camera.width)
-        u = (pick % w).float() + jitter[:, 0]
-        v = torch.div(pick, w, rounding_mode="floor").float() + jitter[:, 1]
-        fx, fy, cx, cy = camera.intrinsics
-        z = fraction * depth.flatten()[pick]
+        h, w = depth.shape
+        # uniform pixels and a uniform fraction of the depth there; pixels that hit nothing (no surface to
+        # be in front of) drop out below, so the batch holds about count × the hit fraction points
+        draws = torch.rand(count, 3, generator=g).to(depth.device)
+        u, v = draws[:, 0] * w, draws[:, 1] * h
+        surface = depth[v.long().clamp(max=h - 1), u.long().clamp(max=w - 1)]
+        z = draws[:, 2] * surface
+        fx, fy, cx, cy = cache.intrinsics[cache.slot[view]]
         local = torch.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], dim=-1)
         rot, t = camera.viewmat[:3, :3], camera.viewmat[:3, 3]
         points = (local - t) @ rot  # Rᵀ (x_c − t)
         seen = cache.in_front(points)  # [P, V]
         seen[:, cache.slot[view]] = True  # in front of the rendered surface by construction
+        seen &= (surface > 0)[:, None]
         point = field.query(points)
         omega_out = cache.centers[None] - points[:, None]  # [P, V, 3] toward each camera
         omega_out = omega_out / omega_out.norm(dim=-1, keepdim=True).clamp_min(1e-12)

@@ -97,19 +97,26 @@ class FrustumMedium:
     def lookup(self, means: Tensor) -> GaussianMedium:  # [N, 3]
         """Trilinear read at each Gaussian's (v, u, w). The Gaussians' positions enter as constants: their
         gradients come from the rasterizer, the medium's from the values it is read at."""
+        return self.read(self.lattice_coords(means))
+
+    @torch.no_grad()
+    def lattice_coords(self, points: Tensor) -> Tensor:  # [N, 3] world -> [N, 3] in [-1, 1]
+        """Where points sit in the lattice, (v, u, w) normalised. It depends only on the camera, the scene
+        box and the options, so fixed points (SfM anchors) can keep theirs for the whole run."""
         cam = self.camera
         dtype = self.volume.dtype
-        with torch.no_grad():
-            means = means.detach().to(dtype)
-            local = means @ cam.viewmat[:3, :3].to(dtype).T + cam.viewmat[:3, 3].to(dtype)
-            fx, fy, cx, cy = cam.intrinsics
-            z = local[:, 2].clamp_min(1e-6)  # Gaussians behind the camera are culled by the rasterizer anyway
-            u = fx * local[:, 0] / z + cx
-            v = fy * local[:, 1] / z + cy
-            dist = (means - self.center).norm(dim=-1)
-            w = dist / (dist + self.t_half)
-            coords = torch.stack([_normalised(v, *self.v_range), _normalised(u, *self.u_range),
-                                  (2 * w / self.w_far - 1).clamp(-1, 1)], dim=-1)
+        points = points.detach().to(dtype)
+        local = points @ cam.viewmat[:3, :3].to(dtype).T + cam.viewmat[:3, 3].to(dtype)
+        fx, fy, cx, cy = cam.intrinsics
+        z = local[:, 2].clamp_min(1e-6)  # Gaussians behind the camera are culled by the rasterizer anyway
+        u = fx * local[:, 0] / z + cx
+        v = fy * local[:, 1] / z + cy
+        dist = (points - self.center).norm(dim=-1)
+        w = dist / (dist + self.t_half)
+        return torch.stack([_normalised(v, *self.v_range), _normalised(u, *self.u_range),
+                            (2 * w / self.w_far - 1).clamp(-1, 1)], dim=-1)
+
+    def read(self, coords: Tensor) -> GaussianMedium:  # [N, 3] from ``lattice_coords``
         values = trilinear(self.volume, coords)  # [N, 6]
         return GaussianMedium(trans_direct=values[:, 0:3], scatter=values[:, 3:6])
 
