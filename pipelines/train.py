@@ -126,26 +126,9 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
     if not run_name.replace("-", "").replace("_", "").replace(".", "").isalnum() or run_name.startswith("."):
         raise UserError(f"--run must be a plain folder name (letters, digits, - _ .), got {run_name!r}")
     densify = cfg.densify if cfg.densify is not None else default_densify(cfg.max_steps)
-    medium = cfg.medium
-    if cfg.model in MEDIUM_MODELS:
-        medium = medium if medium is not None else MediumConfig()
-        try:
-            medium.check()
-        except ValueError as exc:
-            raise UserError(str(exc)) from None
-    elif medium is not None:
-        raise UserError(f"--model {cfg.model} has no medium; the medium options apply to "
-                        f"{', '.join(sorted(MEDIUM_MODELS))}")
-    consistency = cfg.consistency
-    if cfg.model in CONSISTENCY_MODELS:
-        consistency = consistency if consistency is not None else ConsistencyConfig()
-        try:
-            consistency.check()
-        except ValueError as exc:
-            raise UserError(str(exc)) from None
-    elif consistency is not None:
-        raise UserError(f"--model {cfg.model} has no consistency terms; --no-hl/--no-mf/--no-fr and the λs apply "
-                        f"to {', '.join(sorted(CONSISTENCY_MODELS))}")
+    medium = _model_options(cfg.model, cfg.medium, MEDIUM_MODELS, MediumConfig, "has no medium; the medium options")
+    consistency = _model_options(cfg.model, cfg.consistency, CONSISTENCY_MODELS, ConsistencyConfig,
+                                 "has no consistency terms; --no-hl/--no-mf/--no-fr and the λs")
     patience = cfg.patience if cfg.patience is not None else (5 if cfg.max_steps >= EARLY_STOP_MIN_STEPS else 0)
     if patience < 0:
         raise UserError(f"--patience must be ≥ 0, got {patience}")
@@ -154,6 +137,21 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
                         f"{cfg.val_every}")
     return replace(cfg, run_name=run_name, densify=densify, medium=medium, consistency=consistency,
                    patience=patience, background=tuple(float(c) for c in cfg.background))
+
+
+def _model_options(model: str, options, models: frozenset, default, refusal: str):
+    """The options block of the models that take it (its defaults when not given, checked); given for
+    another model, a UserError."""
+    if model in models:
+        options = options if options is not None else default()
+        try:
+            options.check()
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+        return options
+    if options is not None:
+        raise UserError(f"--model {model} {refusal} apply to {', '.join(sorted(models))}")
+    return None
 
 
 def comparable_config(cfg: TrainConfig) -> dict[str, Any]:

@@ -17,6 +17,7 @@ from pipelines.common.checkpoint import latest_checkpoint, load_checkpoint
 from pipelines.common.errors import UserError
 
 from .test_train import BACKEND, CLI, _env
+from .test_train import _copy_scene as _copy
 
 
 @pytest.fixture(scope="module")
@@ -37,14 +38,6 @@ def tracked_fog(tmp_path_factory) -> Path:
     calibrate(CalibrateConfig(images=scene / "images", work=work, colmap=model_dir))
     seed(SeedConfig(work=work))
     return work
-
-
-def _copy(work: Path, dest: Path) -> Path:
-    import shutil
-
-    for part in ("calibrate", "seed"):
-        shutil.copytree(work / part, dest / part)
-    return dest
 
 
 def _cfg(work: Path, **kw):
