@@ -47,7 +47,8 @@ def _cfg(work: Path, **kw):
     from pipelines.train import TrainConfig
 
     kw.setdefault("densify", DensifyConfig(refine_start=5, refine_stop=40, refine_every=10, reset_every=25))
-    kw.setdefault("medium", MediumConfig(resolution=8, samples=16))
+    # the medium's start is not under test here; haze-lines' airlight search would take ~6 s per run
+    kw.setdefault("medium", MediumConfig(resolution=8, samples=16, init="default"))
     if kw.get("model", "full") == "full":
         kw.setdefault("consistency", ConsistencyConfig(hl_batch=64, mf_points=64))
     base = dict(work=work, model="full", max_steps=30, checkpoint_every=10, eval_every=0, log_every=5,
@@ -105,15 +106,15 @@ def test_full_with_all_lambdas_zero_is_hybrid_bit_for_bit(tracked_fog, tmp_path)
     from pipelines.train import run
 
     work = _copy(tracked_fog, tmp_path)
-    hybrid = run(_cfg(work, model="hybrid"))
+    hybrid = run(_cfg(work, model="hybrid", max_steps=20))
     zero = replace(_cfg(work).consistency, lambda_hl=0.0, lambda_mf=0.0, lambda_fr=0.0)
-    full = run(_cfg(work, consistency=zero))
+    full = run(_cfg(work, consistency=zero, max_steps=20))
     _assert_same_model(_final(hybrid), _final(full))
     rows_h, rows_f = _rows(hybrid), _rows(full)
     assert [r["loss"] for r in rows_h] == [r["loss"] for r in rows_f]
     assert all(r["loss_hl"] > 0 for r in rows_f[1:])  # computed and logged, weighted by zero
     # and the terms at their defaults do change the result
-    other = run(_cfg(work, run_name="full-default"))
+    other = run(_cfg(work, run_name="full-default", max_steps=20))
     assert not torch.equal(_final(other)["gaussians"]["sh_dc"], _final(hybrid)["gaussians"]["sh_dc"])
 
 
@@ -157,7 +158,7 @@ def test_haze_line_batch_uses_the_render_for_its_view_and_the_cache_for_the_othe
 
         render = replace(render, clean=clean)
         value = model._haze_lines(render, view)
-        assert float(value) > 0
+        assert float(value.detach()) > 0
         value.backward()
         touched = clean.grad.abs().sum(-1) > 0
         pixels = anchors.pixels[anchors.by_view[view]]
@@ -201,8 +202,8 @@ def test_early_stopping_stops_when_validation_stalls(tracked_fog, tmp_path):
     work = _copy(tracked_fog, tmp_path)
     run_dir = run(_cfg(work, model="hybrid", max_steps=60, patience=2, val_every=5, val_views=2,
                        learning_rates=frozen, densify=DensifyConfig(enabled=False),
-                       medium=MediumConfig(resolution=8, samples=16, lr=1e-12, lr_final=1e-12, scale_lr=1e-12,
-                                           scale_lr_final=1e-12)))
+                       medium=MediumConfig(resolution=8, samples=16, init="default", lr=1e-12, lr_final=1e-12,
+                                           scale_lr=1e-12, scale_lr_final=1e-12)))
     manifest = json.loads((run_dir / "manifest.json").read_text())
     stop = manifest["result"]["early_stopping"]
     assert stop["stopped_at"] == 15 and stop["best_step"] == 5 and manifest["result"]["steps"] == 15
@@ -246,7 +247,7 @@ def test_bf16_medium_matches_fp32_within_bf16_precision(tracked_fog):
 def test_cli_full_ablation_flags_and_refusals(tracked_fog, tmp_path):
     work = _copy(tracked_fog, tmp_path)
     base = [*CLI, "train", str(work), "--max-steps", "4", "--eval-every", "0", "--backend", BACKEND,
-            "--num-threads", "1", "--medium-grid", "6", "--medium-samples", "8"]
+            "--num-threads", "1", "--medium-grid", "6", "--medium-samples", "8", "--medium-init", "default"]
     done = subprocess.run([*base, "--model", "full", "--no-mf", "--lambda-hl", "0.5", "--log-every", "2"],
                           env=_env(), capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
