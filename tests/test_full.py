@@ -13,10 +13,12 @@ import numpy as np
 import pytest
 import torch
 
-from pipelines.common.checkpoint import latest_checkpoint, load_checkpoint
+from pipelines.common.checkpoint import latest_checkpoint
 from pipelines.common.errors import UserError
 
 from .test_train import BACKEND, CLI, _env
+from .test_hybrid import _assert_same as _assert_same_model
+from .test_hybrid import _final
 from .test_train import _copy_scene as _copy
 
 
@@ -59,17 +61,6 @@ def _cfg(work: Path, **kw):
 
 def _rows(run_dir: Path) -> list[dict]:
     return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
-
-
-def _final(run_dir: Path) -> dict:
-    return load_checkpoint(latest_checkpoint(run_dir / "ckpts"))["model"]
-
-
-def _assert_same_model(a: dict, b: dict) -> None:
-    for name, value in a["gaussians"].items():
-        assert torch.equal(b["gaussians"][name], value), name
-    for name, value in a["medium"]["params"].items():
-        assert torch.equal(b["medium"]["params"][name], value), name
 
 
 def test_full_logs_every_term_and_the_ablations_remove_exactly_one(tracked_fog, tmp_path):
