@@ -323,7 +323,7 @@ def run(cfg: TrainConfig) -> Path:
         _write_status(run_dir, record, "failed", error="too few views for validation")
         raise UserError(f"early stopping holds out {len(val_idx)} training views but there are only "
                         f"{len(train_idx)}; lower --val-views or pass --patience 0", calib)
-    train_idx = [i for i in train_idx if i not in set(val_idx)]
+    train_idx = [i for i in train_idx if i not in val_idx]
     images = [torch.from_numpy(np.ascontiguousarray(im)).to(device) for im in dataset.images]
     cameras = [camera_from_view(v, device) for v in dataset.views]
     model = MODELS[cfg.model](read_gaussian_ply(init_ply), dataset, cfg).to(device)

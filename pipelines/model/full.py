@@ -29,16 +29,17 @@ are in the checkpoint, so a resumed run continues exactly.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from ..raster import Camera
-from ..raster.sampling import bilinear_taps, gather_taps, sample_bilinear
+from ..metrics.consistency import backproject
+from ..raster.sampling import bilinear_taps, gather_taps
 from .hybrid import HybridModel, MediumConfig
-from .medium import sggx_phase
+from .medium import MediumPoint
 from .registry import Render, camera_from_view
 
 TERMS = ("hl", "mf", "fr")
@@ -95,11 +96,6 @@ class _Anchors:
         self.track = torch.tensor(track_of, dtype=torch.int64, device=device)  # [E]
         self.view = torch.tensor(view_of, dtype=torch.int64, device=device)  # [E]
         self.pixels = torch.tensor(np.array(pixels).reshape(-1, 2), dtype=torch.float32, device=device)  # [E, 2]
-        observed = torch.zeros(n, 3, dtype=torch.float32, device=device)  # I_v(x), read once from the photos
-        for v in sorted(set(view_of)):
-            rows = (self.view == v).nonzero().flatten()
-            image = torch.from_numpy(np.ascontiguousarray(dataset.images[v])).to(device)
-            observed[rows] = sample_bilinear(image, self.pixels[rows])
         # [T, L] element ids of each track (−1 pads): the batch gathers its anchors' other views from here
         counts = torch.bincount(self.track, minlength=len(xyz)) if n else torch.zeros(0, dtype=torch.int64)
         width = int(counts.max()) if n else 0
@@ -116,6 +112,11 @@ class _Anchors:
                      for v, e in self.by_view.items()}
         self.rows = {v: table[self.track[e]] for v, e in self.by_view.items()}
         self.own = {v: self.rows[v] == e[:, None] for v, e in self.by_view.items()}
+        observed = torch.zeros(n, 3, dtype=torch.float32, device=device)  # I_v(x), read once from the photos
+        for v, e in self.by_view.items():
+            if len(e):
+                image = torch.from_numpy(np.ascontiguousarray(dataset.images[v])).to(device)
+                observed[e] = gather_taps(image, *self.taps[v])
         self.lattice: dict[int, Tensor] = {}  # anchors' frustum-lattice coordinates per view, on first use
         # per element, one row so that a batch is one gather: I (3, fixed), then the cache of the element's
         # last render: Ĵ (3), τ (3), S (3), and 1 once it was rendered
@@ -139,7 +140,6 @@ class _DepthCache:
         self.viewmats = torch.stack([c.viewmat for c in cams])  # [V, 4, 4]
         self.Ks = torch.stack([c.K for c in cams])  # [V, 3, 3]
         self.centers = torch.stack([c.center for c in cams])  # [V, 3]
-        self.intrinsics = [c.intrinsics for c in cams]  # (fx, fy, cx, cy) as floats, read once
         sizes = [(int(c.height), int(c.width)) for c in cams]
         self.stride = [max(1, -(-max(h, w) // cell_target)) for h, w in sizes]
         cells = [(-(-h // s), -(-w // s)) for (h, w), s in zip(sizes, self.stride)]
@@ -263,20 +263,15 @@ class FullModel(HybridModel):
         draws = torch.rand(count, 3, generator=g).to(depth.device)
         u, v = draws[:, 0] * w, draws[:, 1] * h
         surface = depth[v.long().clamp(max=h - 1), u.long().clamp(max=w - 1)]
-        z = draws[:, 2] * surface
-        fx, fy, cx, cy = cache.intrinsics[cache.slot[view]]
-        local = torch.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], dim=-1)
-        rot, t = camera.viewmat[:3, :3], camera.viewmat[:3, 3]
-        points = (local - t) @ rot  # Rᵀ (x_c − t)
+        points = backproject(draws[:, 2] * surface, torch.stack([u, v], dim=-1), camera.K, camera.viewmat)
         seen = cache.in_front(points)  # [P, V]
         seen[:, cache.slot[view]] = True  # in front of the rendered surface by construction
         seen &= (surface > 0)[:, None]
         point = field.query(points)
         omega_out = cache.centers[None] - points[:, None]  # [P, V, 3] toward each camera
         omega_out = omega_out / omega_out.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        phase = sggx_phase(point.sggx_log_scales[:, None], point.sggx_quats[:, None], field.sun_direction,
-                           omega_out)  # [P, V]
-        radiance = point.albedo[:, None, :] * (field.ambient + field.sun_radiance * phase[..., None])
+        per_point = MediumPoint(**{f.name: getattr(point, f.name)[:, None] for f in fields(MediumPoint)})
+        radiance = field.inscatter(per_point, omega_out)  # [P, V, 3]
         loss = microflake_consistency(radiance, seen)
         cache.store(view, render.depth)
         return loss

@@ -284,10 +284,11 @@ class MediumField:
                            albedo=torch.sigmoid(raw[:, off:off + 3]),
                            sggx_log_scales=raw[:, off + 3:off + 6], sggx_quats=raw[:, off + 6:off + 10])
 
-    def inscatter(self, point: MediumPoint, omega_out: Tensor) -> Tensor:  # omega_out [P, 3] -> L_s [P, 3]
-        """L_s = ρ (L_amb + E f_p(ω_l → ω_o | S))."""
+    def inscatter(self, point: MediumPoint, omega_out: Tensor) -> Tensor:  # omega_out [..., 3] -> L_s [..., 3]
+        """L_s = ρ (L_amb + E f_p(ω_l → ω_o | S)); shapes broadcast as in `sggx_phase` (points [P, 1, ·]
+        against view directions [P, V, 3] give every point toward every view)."""
         phase = sggx_phase(point.sggx_log_scales, point.sggx_quats, self.sun_direction, omega_out)
-        return point.albedo * (self.ambient + self.sun_radiance * phase[:, None])
+        return point.albedo * (self.ambient + self.sun_radiance * phase[..., None])
 
     def integrate(
         self,
