@@ -5,8 +5,8 @@
 
 Each scene is imported with its true poses (calibrate --colmap, seed) into a temporary workspace; the
 models train for --steps with the same seed; each is scored on the test views against the scene's ground
-truth (`pipelines.evaluate.ground_truth_scores`) and with the cross-view consistency metrics of SPEC §6
-(`pipelines.evaluate.consistency_scores`: ΔPSNR, colour and depth variance at the SfM anchors). One JSON
+truth and with the cross-view consistency metrics of SPEC §6 (ΔPSNR, colour and depth variance at the SfM
+anchors), both by `pipelines.evaluate.score_run`, what the eval stage reports. One JSON
 line per model and scene, then summary lines per scene:
 
 - ``quality_summary`` (hybrid against the 3dgs reference, issue #7): hybrid's clean PSNR ≥ 3dgs's + 8 dB,
@@ -36,7 +36,7 @@ from bench_train import import_scene  # noqa: E402  (calibrate --colmap + seed, 
 
 def train_and_score(work: Path, scene: Path, model: str, medium: str | None, steps: int, seed: int,
                     threads: int, consistency=None) -> dict:
-    from pipelines.evaluate import consistency_scores, ground_truth_scores
+    from pipelines.evaluate import score_run
     from pipelines.model.hybrid import MediumConfig
     from pipelines.train import TrainConfig, load_run, run, sh_degree_at
 
@@ -48,9 +48,7 @@ def train_and_score(work: Path, scene: Path, model: str, medium: str | None, ste
     wall = time.perf_counter() - t0
     trained, dataset, cfg, step = load_run(run_dir)
     degree = sh_degree_at(step, cfg.sh_degree_interval, cfg.max_sh_degree)
-    scores = ground_truth_scores(trained, dataset, scene / "gt", dataset.split("test"), sh_degree=degree,
-                                 backend="cpu")
-    scores.update(consistency_scores(trained, dataset, dataset.split("test"), sh_degree=degree, backend="cpu"))
+    scores = score_run(trained, dataset, gt_dir=scene / "gt", sh_degree=degree, backend="cpu").metrics
     manifest = json.loads((run_dir / "manifest.json").read_text())
     return {"bench": "quality", "scene": scene.name, "model": model, "medium": medium, "steps": steps, "seed": seed,
             "threads": threads, "train_wall_s": round(wall, 1),
@@ -66,20 +64,20 @@ def medium_bars(ref: dict, hyb: dict) -> dict:
         "depth_absrel_ok": (hyb["gt_depth_absrel"] is not None and ref["gt_depth_absrel"] is not None
                             and hyb["gt_depth_absrel"] < ref["gt_depth_absrel"]),
         "airlight_ok": hyb.get("airlight_err_max") is not None and hyb["airlight_err_max"] <= 0.05,
-        "test_psnr_drop_db": round(ref["test_psnr"] - hyb["test_psnr"], 3),
-        "test_psnr_ok": hyb["test_psnr"] >= ref["test_psnr"] - 0.5,
+        "test_psnr_drop_db": round(ref["psnr"] - hyb["psnr"], 3),
+        "test_psnr_ok": hyb["psnr"] >= ref["psnr"] - 0.5,
     }
 
 
 def consistency_bars(hyb: dict, full: dict) -> dict:
     """Issue #8: full against hybrid (relative changes: negative is better for the variances)."""
-    change = {k: round(full[k] / hyb[k] - 1, 4) for k in ("color_variance", "depth_variance", "delta_psnr")}
+    change = {k: round(full[k] / hyb[k] - 1, 4) for k in ("color_var", "depth_var", "delta_psnr")}
     return {
-        "color_variance_change": change["color_variance"], "color_variance_ok": change["color_variance"] <= -0.10,
-        "depth_variance_change": change["depth_variance"], "depth_variance_ok": change["depth_variance"] <= -0.10,
+        "color_variance_change": change["color_var"], "color_variance_ok": change["color_var"] <= -0.10,
+        "depth_variance_change": change["depth_var"], "depth_variance_ok": change["depth_var"] <= -0.10,
         "delta_psnr_change": change["delta_psnr"], "delta_psnr_ok": full["delta_psnr"] <= hyb["delta_psnr"],
-        "test_psnr_diff_db": round(full["test_psnr"] - hyb["test_psnr"], 3),
-        "test_psnr_ok": full["test_psnr"] >= hyb["test_psnr"] - 0.1,
+        "test_psnr_diff_db": round(full["psnr"] - hyb["psnr"], 3),
+        "test_psnr_ok": full["psnr"] >= hyb["psnr"] - 0.1,
         "clean_psnr_diff_db": round(full["gt_clean_psnr"] - hyb["gt_clean_psnr"], 3),
         "clean_psnr_ok": full["gt_clean_psnr"] >= hyb["gt_clean_psnr"] - 0.1,
         "clean_psnr_surfaces_diff_db": round(full["gt_clean_psnr_surfaces"] - hyb["gt_clean_psnr_surfaces"], 3),

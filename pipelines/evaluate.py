@@ -1,126 +1,333 @@
-"""Scoring trained models (the `eval` stage of issue #9 builds on this).
+"""Stage `eval`: every metric of SPEC §6 for a trained run, per view and overall, and a report page.
 
-`ground_truth_scores` renders the test views of a run with every component and compares them with a
-synthetic scene's ground truth: the clean render Ĵ against gt/clean (whole image; a model without a
-medium is scored with its plain render, which is its only picture of the scene) and, as a diagnostic,
-over the pixels whose true depth is finite (the surfaces: the clean colour of the sky is not observable
-through a thick medium, and dominates the whole-image score underwater), depth AbsRel over the
-pixels where the truth is finite and the render hit something, and the airlight error ‖Â − A‖₂ for
-models that report an airlight (``medium.json``).
+Writes ``WORK/eval/<run>/``::
+
+    metrics.json    psnr, ssim, lpips (test views, foggy photo vs render), delta_psnr, psnr_std,
+                    color_var, depth_var, anchors; with ground truth gt_clean_psnr, gt_clean_ssim,
+                    gt_clean_psnr_surfaces, gt_depth_absrel, gt_depth_fraction, airlight_err
+    per_view.json   the image metrics of each test view
+    report.html     metric table, plots, training curves and an image grid per test view (opens offline)
+    plots/  images/ what the report shows
+    manifest.json
+
+Definitions (SPEC §6): PSNR on images in [0, 1], capped at ``PSNR_CAP`` dB (an MSE of 0, an image equal to
+its reference, scores the cap, so that metrics.json stays plain JSON); SSIM with an 11×11 Gaussian window,
+σ = 1.5 (`pipelines.losses.ssim`, equal to skimage's); LPIPS AlexNet v0.1 (`pipelines.metrics.lpips`).
+ΔPSNR = max − min of the test views' PSNR, with their std. Colour variance of the clean render Ĵ at each
+SfM anchor's pixel across the views that observe it (anchors in ≥ ``min_views`` registered views, every
+view, train and test), averaged over RGB and anchors; depth variance of the anchors' pixel depths
+back-projected to 3-D, the mean squared distance from their centroid over scene-scale² (scene-scale =
+the camera centres' radius around their mean). "At x's pixel" is the pixel that contains the track
+element. Ground truth (``--gt`` or ``gt/`` beside the photos, the layout `synth` writes): Ĵ against
+gt/clean over the whole image (and, as a diagnostic, over the pixels whose true depth is finite: the
+clean colour of the sky cannot be seen through a thick medium), depth AbsRel over the pixels where the
+truth is finite and the render hit something (with the fraction of such pixels), and ‖Â − A‖₂ for models
+that report an airlight.
 """
 
 from __future__ import annotations
 
+import json
+import math
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from .metrics import psnr
-from .metrics.groundtruth import depth_absrel, read_gt_airlight, read_gt_clean, read_gt_depth
-from .model.registry import camera_from_view
+from .common.console import info, warn
+from .common.errors import UserError
+from .common.stage import StageContext, run_stage
+from .common.workspace import default_gt_dir, find_run
+
+PSNR_CAP = 100.0  # dB: the PSNR of an MSE of 1e-10 and below
+METRIC_KEYS = ("psnr", "ssim", "lpips", "delta_psnr", "psnr_std", "color_var", "depth_var", "anchors",
+               "gt_clean_psnr", "gt_clean_ssim", "gt_clean_psnr_surfaces", "gt_depth_absrel", "gt_depth_fraction",
+               "airlight_err")
+
+
+@dataclass
+class EvalConfig:
+    work: Path
+    run_name: str | None = None  # None: the only (or newest finished) train run
+    gt: Path | None = None  # None: gt/ beside the input photos when there is one
+    lpips: bool = True
+    min_views: int = 3  # anchors seen in fewer views are left out of the variances
+    backend: str = "auto"
+    force: bool = False
+
+
+@dataclass
+class Scores:
+    metrics: dict[str, Any]
+    per_view: list[dict[str, Any]]
+    # per test view name: the images the report shows (float [H, W, 3] or depth [H, W])
+    images: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+
+
+def psnr_capped(pred: torch.Tensor, target: torch.Tensor) -> float:
+    from .metrics import psnr
+
+    return min(psnr(pred, target), PSNR_CAP)
+
+
+def check_gt(gt_dir: Path, names: list[str]) -> None:
+    """A ground-truth folder must hold clean/<stem>.png or depth/<stem>.npy for every test view."""
+    gt_dir = Path(gt_dir)
+    if not gt_dir.is_dir():
+        raise UserError("ground-truth folder not found", gt_dir)
+    missing = [n for n in names if not (gt_dir / "clean" / f"{Path(n).stem}.png").is_file()
+               and not (gt_dir / "depth" / f"{Path(n).stem}.npy").is_file()]
+    if missing:
+        raise UserError(f"no ground truth for {len(missing)} of {len(names)} test views (looked for "
+                        f"clean/{Path(missing[0]).stem}.png or depth/{Path(missing[0]).stem}.npy); is this the "
+                        "gt folder of these photos?", gt_dir)
 
 
 @torch.no_grad()
-def ground_truth_scores(model, dataset, gt_dir: Path, indices: list[int], *, sh_degree: int,
-                        backend: str = "auto") -> dict[str, Any]:
-    device = next(iter(model.gaussians.values())).device
-    clean_psnrs, surface_psnrs, absrels, fractions, test_psnrs = [], [], [], [], []
-    for i in indices:
-        view = dataset.views[i]
-        render = model.render(camera_from_view(view, device), sh_degree=sh_degree, backend=backend, components=True)
-        image = torch.from_numpy(np.ascontiguousarray(dataset.images[i])).to(device)
-        test_psnrs.append(psnr(render.rgb.clamp(0, 1), image))
-        clean_render = render.clean.clamp(0, 1).cpu()
-        clean = read_gt_clean(gt_dir, view.name)
-        if clean is not None:
-            clean = torch.from_numpy(clean)
-            clean_psnrs.append(psnr(clean_render, clean))
-        depth = read_gt_depth(gt_dir, view.name)
-        if clean is not None and depth is not None and np.isfinite(depth).any():
-            surfaces = torch.from_numpy(np.isfinite(depth))
-            surface_psnrs.append(psnr(clean_render[surfaces], clean[surfaces]))
-        if depth is not None:
-            rendered_depth = render.depth[..., 0].cpu().numpy()
-            absrel, fraction = depth_absrel(rendered_depth, depth, rendered_depth > 0)
-            if absrel is not None:
-                absrels.append(absrel)
-            fractions.append(fraction)
-    scores: dict[str, Any] = {
-        "test_psnr": float(np.mean(test_psnrs)) if test_psnrs else None,
-        "gt_clean_psnr": float(np.mean(clean_psnrs)) if clean_psnrs else None,
-        "gt_clean_psnr_surfaces": float(np.mean(surface_psnrs)) if surface_psnrs else None,
-        "gt_depth_absrel": float(np.mean(absrels)) if absrels else None,
-        "gt_depth_fraction": float(np.mean(fractions)) if fractions else None,
-        "views": len(indices),
-    }
-    truth = read_gt_airlight(gt_dir)
-    info = model.artifacts().get("medium.json")
-    if truth is not None and info is not None:
-        learned = np.asarray(info["airlight"], np.float64)
-        scores["airlight"] = [round(float(a), 4) for a in learned]
-        scores["airlight_true"] = [float(a) for a in truth]
-        scores["airlight_err"] = float(np.linalg.norm(learned - truth))
-        scores["airlight_err_max"] = float(np.abs(learned - truth).max())
-    return scores
-
-
-@torch.no_grad()
-def consistency_scores(model, dataset, test_indices: list[int], *, sh_degree: int, backend: str = "auto",
-                       min_views: int = 3) -> dict[str, Any]:
-    """The cross-view consistency metrics of SPEC §6:
-
-    - ΔPSNR = max − min of the test views' PSNR (and their std);
-    - colour variance of the clean render Ĵ_v at each SfM anchor's pixel across the views that observe it
-      (anchors with ≥ ``min_views``, every registered view), averaged over RGB and anchors;
-    - depth variance: D_v at the same pixels back-projected to 3-D, the mean squared distance from the
-      anchor's centroid, over scene-scale² (scene-scale = the camera centres' radius around their mean).
-
-    "At x's pixel" is the pixel that contains the track element (no interpolation across silhouettes).
-    """
+def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_indices: list[int] | None = None,
+              gt_dir: Path | None = None, lpips=None, min_views: int = 3, keep_images: bool = False) -> Scores:
+    """One pass over the views: image metrics on the test views, consistency at the SfM anchors, ground
+    truth when ``gt_dir`` is given. ``lpips``: a loaded `metrics.lpips.LPIPS`, or None to leave it out."""
+    from .losses import ssim
     from .metrics.consistency import backproject, color_variance, delta_psnr, depth_variance
+    from .metrics.groundtruth import depth_absrel, read_gt_airlight, read_gt_clean, read_gt_depth
+    from .metrics.lpips import MIN_SIDE as LPIPS_MIN_SIDE  # AlexNet's pooling leaves nothing of less
+    from .model.registry import camera_from_view
 
     device = next(iter(model.gaussians.values())).device
+    test = list(dataset.split("test") if test_indices is None else test_indices)
     tracks = [t for t in dataset.tracks if len(t.view_indices) >= min_views]
     width = max((len(t.view_indices) for t in tracks), default=0)
-    clean = torch.zeros(len(tracks), width, 3, dtype=torch.float64)
+    clean_at = torch.zeros(len(tracks), width, 3, dtype=torch.float64)
     points = torch.zeros(len(tracks), width, 3, dtype=torch.float64)
-    valid = torch.zeros(len(tracks), width, dtype=torch.bool)
+    observed = torch.zeros(len(tracks), width, dtype=torch.bool)
     has_depth = torch.zeros(len(tracks), width, dtype=torch.bool)
     by_view: dict[int, list[tuple[int, int]]] = {}
     for a, track in enumerate(tracks):
         for k, v in enumerate(track.view_indices):
             by_view.setdefault(int(v), []).append((a, k))
-    psnrs = []
-    for i in range(len(dataset.views)):
-        if i not in by_view and i not in test_indices:
-            continue
+
+    per_view, images = [], {}
+    for i in sorted(set(test) | set(by_view)):
         view = dataset.views[i]
         render = model.render(camera_from_view(view, device), sh_degree=sh_degree, backend=backend, components=True)
-        if i in test_indices:
-            image = torch.from_numpy(np.ascontiguousarray(dataset.images[i])).to(device)
-            psnrs.append(psnr(render.rgb.clamp(0, 1), image))
-        if i not in by_view:
-            continue
-        slots = by_view[i]
-        pixels = torch.tensor(np.array([tracks[a].pixels[k] for a, k in slots]), dtype=torch.float64)
-        col = pixels[:, 0].floor().long().clamp(0, int(view.width) - 1)
-        row = pixels[:, 1].floor().long().clamp(0, int(view.height) - 1)
-        depth = render.depth[..., 0].double().cpu()[row, col]
-        rows = torch.tensor([a for a, _ in slots])
-        cols = torch.tensor([k for _, k in slots])
-        clean[rows, cols] = render.clean.clamp(0, 1).double().cpu()[row, col]
-        hit = depth > 0  # a pixel that sees nothing has no depth to back-project
-        world = backproject(depth, pixels, torch.tensor(np.asarray(view.K)),
-                            torch.tensor(np.asarray(view.cam_from_world)))
-        points[rows, cols] = world
-        valid[rows, cols] = True
-        has_depth[rows, cols] = hit
-    scores = {"color_variance": color_variance(clean, valid, min_views=min_views),
-              "depth_variance": depth_variance(points, has_depth, float(dataset.scene_radius),
-                                               min_views=min_views),
-              "consistency_anchors": len(tracks)}
-    if psnrs:
-        scores.update(delta_psnr(psnrs))
-    return scores
+        rgb, clean = render.rgb.clamp(0, 1).float().cpu(), render.clean.clamp(0, 1).float().cpu()
+        depth = render.depth[..., 0].float().cpu()
+        if i in test:
+            photo = torch.from_numpy(np.ascontiguousarray(dataset.images[i])).float()
+            row = {"name": view.name, "psnr": psnr_capped(rgb, photo),
+                   "ssim": float(ssim(rgb, photo)) if min(rgb.shape[:2]) >= 11 else None}
+            if lpips is not None and min(rgb.shape[:2]) >= LPIPS_MIN_SIDE:
+                row["lpips"] = float(lpips(rgb, photo))
+            if gt_dir is not None:
+                row.update(_gt_view(clean, depth.numpy(), gt_dir, view.name, ssim, read_gt_clean, read_gt_depth,
+                                    depth_absrel))
+            per_view.append(row)
+            if keep_images:
+                images[view.name] = {"input": photo.numpy(), "render": rgb.numpy(), "clean": clean.numpy(),
+                                     "depth": depth.numpy()}
+                if gt_dir is not None:
+                    for key, value in (("gt_clean", read_gt_clean(gt_dir, view.name)),
+                                       ("gt_depth", read_gt_depth(gt_dir, view.name))):
+                        if value is not None:
+                            images[view.name][key] = value
+        if i in by_view:
+            slots = by_view[i]
+            pixels = torch.tensor(np.array([tracks[a].pixels[k] for a, k in slots]), dtype=torch.float64)
+            col = pixels[:, 0].floor().long().clamp(0, int(view.width) - 1)
+            row_px = pixels[:, 1].floor().long().clamp(0, int(view.height) - 1)
+            z = depth.double()[row_px, col]
+            rows = torch.tensor([a for a, _ in slots])
+            cols = torch.tensor([k for _, k in slots])
+            clean_at[rows, cols] = clean.double()[row_px, col]
+            points[rows, cols] = backproject(z, pixels, torch.tensor(np.asarray(view.K)),
+                                             torch.tensor(np.asarray(view.cam_from_world)))
+            observed[rows, cols] = True
+            has_depth[rows, cols] = z > 0  # a pixel that sees nothing has no depth to back-project
+
+    metrics: dict[str, Any] = {"psnr": _mean(per_view, "psnr"), "ssim": _mean(per_view, "ssim"),
+                               "lpips": _mean(per_view, "lpips") if lpips is not None else None}
+    if per_view:
+        metrics.update(delta_psnr([r["psnr"] for r in per_view]))
+    metrics["color_var"] = _finite(color_variance(clean_at, observed, min_views=min_views))
+    metrics["depth_var"] = _finite(depth_variance(points, has_depth, float(dataset.scene_radius),
+                                                  min_views=min_views))
+    metrics["anchors"] = len(tracks)
+    if gt_dir is not None:
+        for key in ("gt_clean_psnr", "gt_clean_ssim", "gt_clean_psnr_surfaces", "gt_depth_absrel",
+                    "gt_depth_fraction"):
+            metrics[key] = _mean(per_view, key)
+        truth = read_gt_airlight(gt_dir)
+        info_json = model.artifacts().get("medium.json")
+        if truth is not None and info_json is not None:
+            learned = np.asarray(info_json["airlight"], np.float64)
+            metrics["airlight_err"] = float(np.linalg.norm(learned - truth))
+            metrics["airlight_err_max"] = float(np.abs(learned - truth).max())
+            metrics["airlight"] = [round(float(a), 4) for a in learned]
+            metrics["airlight_true"] = [float(a) for a in truth]
+    metrics["test_views"] = len(per_view)
+    return Scores(metrics=metrics, per_view=per_view, images=images)
+
+
+def _gt_view(clean: torch.Tensor, depth: np.ndarray, gt_dir: Path, name: str, ssim, read_gt_clean, read_gt_depth,
+             depth_absrel) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    truth = read_gt_clean(gt_dir, name)
+    true_depth = read_gt_depth(gt_dir, name)
+    for what, value in (("clean", truth), ("depth", true_depth)):
+        if value is not None and tuple(value.shape[:2]) != tuple(clean.shape[:2]):
+            raise UserError(f"ground-truth {what} of {name} is {value.shape[1]}×{value.shape[0]} but the render is "
+                            f"{clean.shape[1]}×{clean.shape[0]} (trained with --downscale?)", gt_dir)
+    if truth is not None:
+        truth_t = torch.from_numpy(truth)
+        out["gt_clean_psnr"] = psnr_capped(clean, truth_t)
+        out["gt_clean_ssim"] = float(ssim(clean, truth_t)) if min(clean.shape[:2]) >= 11 else None
+        if true_depth is not None and np.isfinite(true_depth).any():
+            surfaces = torch.from_numpy(np.isfinite(true_depth))
+            out["gt_clean_psnr_surfaces"] = psnr_capped(clean[surfaces], truth_t[surfaces])
+    if true_depth is not None:
+        absrel, fraction = depth_absrel(depth, true_depth, depth > 0)
+        out["gt_depth_absrel"], out["gt_depth_fraction"] = absrel, fraction
+    return out
+
+
+def _mean(rows: list[dict[str, Any]], key: str) -> float | None:
+    values = [r[key] for r in rows if r.get(key) is not None]
+    return float(np.mean(values)) if values else None
+
+
+def _finite(value: float) -> float | None:
+    return value if math.isfinite(value) else None
+
+
+# ---------------------------------------------------------------- the stage
+
+def run(cfg: EvalConfig) -> Path:
+    from dataclasses import replace
+
+    from .common.checkpoint import latest_checkpoint
+    from .train import CKPT_DIR, training_device
+
+    work = Path(cfg.work)
+    run_dir = find_run(work, cfg.run_name)
+    gt = Path(cfg.gt) if cfg.gt is not None else default_gt_dir(work)
+    cfg = replace(cfg, run_name=run_dir.name, gt=gt)
+    if cfg.min_views < 2:
+        raise UserError(f"--min-views must be at least 2, got {cfg.min_views}")
+    if gt is not None:
+        from .scene.dataset import load_dataset
+
+        names = load_dataset(work / "calibrate", load_images=False)
+        check_gt(gt, [names.views[i].name for i in names.split("test")])
+    device = training_device(cfg.backend)
+    inputs = {"checkpoint": latest_checkpoint(run_dir / CKPT_DIR), "sparse": work / "calibrate" / "sparse",
+              "images": work / "calibrate" / "images", "gt": gt}
+
+    def body(ctx: StageContext) -> None:
+        _evaluate(cfg, run_dir, device, ctx)
+
+    return run_stage(work / "eval" / cfg.run_name, "eval", inputs, cfg, body, force=cfg.force)
+
+
+def _load_lpips(wanted: bool) -> tuple[Any, str | None]:
+    """(the LPIPS network or None, why it is missing)."""
+    if not wanted:
+        return None, "turned off (--no-lpips)"
+    from .metrics import lpips as lp
+
+    try:
+        return lp.LPIPS.load(), None
+    except UserError as exc:
+        warn(f"LPIPS left out: {exc}")
+        return None, f"weights not found; {lp.HOW_TO_GET}"
+
+
+def _evaluate(cfg: EvalConfig, run_dir: Path, device: torch.device, ctx: StageContext) -> None:
+    from .io import maps
+    from .io.report import write_report
+    from .render import depth_range
+    from .train import METRICS, load_run, sh_degree_at
+
+    model, dataset, tcfg, step = load_run(run_dir, device)
+    degree = sh_degree_at(step, tcfg.sh_degree_interval, tcfg.max_sh_degree)
+    net, lpips_note = _load_lpips(cfg.lpips)
+    with ctx.timed("score"):
+        scores = score_run(model, dataset, sh_degree=degree, backend=cfg.backend, gt_dir=cfg.gt, lpips=net,
+                           min_views=cfg.min_views, keep_images=True)
+    metrics = {"run": cfg.run_name, "model": tcfg.model, "step": step, **scores.metrics}
+    if lpips_note:
+        metrics["lpips_note"] = lpips_note
+    out = ctx.staging
+    from .common import atomic
+
+    atomic.write_json(out / "metrics.json", metrics)
+    atomic.write_json(out / "per_view.json", scores.per_view)
+
+    lo, hi = depth_range(dataset, dataset.split("test"))
+    grids = []
+    for name, shown in scores.images.items():
+        stem, cells = Path(name).stem, []
+        for label, image in shown.items():
+            rel = f"images/{stem}_{label}.png"
+            if image.ndim == 2:  # a depth map
+                image = maps.colorize_depth(np.where(np.isfinite(image), image, 0.0), lo, hi)[0]
+            maps.write_png(out / rel, image)
+            cells.append((label.replace("_", " "), rel))
+        grids.append({"name": name, "images": cells})
+    curves = _read_curves(run_dir / METRICS)
+    shown_metrics = {k: metrics.get(k) for k in METRIC_KEYS if k in metrics}
+    if lpips_note:
+        shown_metrics["lpips_note"] = lpips_note
+    notes = [f"run {cfg.run_name} ({tcfg.model}), step {step}, {len(scores.per_view)} test views, "
+             f"{dataset.views[0].width}×{dataset.views[0].height}",
+             f"ground truth: {cfg.gt}" if cfg.gt else "no ground truth (pass --gt DIR for synthetic scenes)"]
+    report = write_report(out, title=f"scatter-recon eval: {cfg.run_name}", metrics=shown_metrics,
+                          per_view=scores.per_view, curves=curves, grids=grids, notes=notes)
+    ctx.outputs.update({"metrics": "metrics.json", "per_view": "per_view.json", "report": report.name})
+    ctx.extra.update({"run": cfg.run_name, "step": step, "gt": str(cfg.gt) if cfg.gt else None,
+                      "psnr_cap_db": PSNR_CAP})
+    summary = ", ".join(f"{k} {_short(metrics.get(k))}" for k in ("psnr", "ssim", "lpips", "delta_psnr",
+                                                                    "color_var", "depth_var")
+                        if metrics.get(k) is not None)
+    info(f"eval: {cfg.run_name}: {summary}")
+    info(f"eval: metrics.json, per_view.json, report.html → {Path(cfg.work) / 'eval' / cfg.run_name}")
+
+
+def _short(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def _read_curves(path: Path) -> list[dict[str, Any]]:
+    rows = []
+    if path.exists():
+        for line in path.read_text(encoding="utf-8").splitlines():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                break
+    return rows
+
+
+def compare(work: Path, runs: list[str], **options) -> Path:
+    """Evaluate each run (skipped when up to date) and write WORK/eval/compare.{md,json}; returns the .md."""
+    from .common import atomic
+    from .common.stage import read_manifest
+    from .io.report import compare_table
+
+    if len(runs) < 2:
+        raise UserError(f"--compare needs at least two runs, got {len(runs)}")
+    work = Path(work)
+    table = {}
+    for name in runs:
+        stage = run(EvalConfig(work=work, run_name=name, **options))
+        table[name] = json.loads((stage / "metrics.json").read_text(encoding="utf-8"))
+        read_manifest(stage)
+    markdown, columns, rows = compare_table(table)
+    atomic.write_text(work / "eval" / "compare.md", markdown)
+    atomic.write_json(work / "eval" / "compare.json", {"runs": runs, "columns": columns, "rows": rows,
+                                                        "metrics": table})
+    return work / "eval" / "compare.md"

@@ -66,6 +66,25 @@ _NOT_COMPARED = frozenset({"resume", "fail_at_step", "keep_checkpoints"})
 EARLY_STOP_MIN_STEPS = 5000  # early stopping is on by default from this many steps
 
 
+@dataclass(frozen=True)
+class Budget:
+    """What a run does when the user names no --max-steps / --max-gaussians."""
+
+    max_steps: int
+    max_gaussians: int  # 0: no cap
+
+
+# CUDA: the 3DGS schedule. CPU: a tenth of it, the density-control schedule compressed with it, and a cap on
+# the Gaussians (at 85k the 2-core rate falls under 10 it/s). Measured on sample_data/fog (200×150, 24
+# training views; README "Defaults"): 3000 steps train 3dgs in about 4 min and hybrid in about 6 on 2 cores.
+BUDGETS = {"cuda": Budget(max_steps=30_000, max_gaussians=0), "cpu": Budget(max_steps=3_000, max_gaussians=50_000)}
+
+
+def default_budget(backend: str = "auto") -> Budget:
+    """The step budget and Gaussian cap for the device ``backend`` trains on."""
+    return BUDGETS["cuda" if training_device(backend).type == "cuda" else "cpu"]
+
+
 class TrainingInterrupted(UserError):
     """Ctrl-C: a checkpoint was written; exit status 130 like any interrupted command."""
 
@@ -77,7 +96,8 @@ class TrainConfig:
     work: Path
     model: str = "3dgs"
     run_name: str | None = None  # None: the model name
-    max_steps: int = 30_000
+    max_steps: int | None = None  # None: the device's budget (default_budget: 30k on CUDA, 3k on the CPU)
+    max_minutes: float | None = None  # stop at this much training time (a final checkpoint and evaluation)
     seed: int = 0
     backend: str = "auto"
     downscale: int = 1
@@ -113,6 +133,15 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
     """Fill in defaults that depend on other fields and check ranges (UserError on bad values)."""
     if cfg.model not in MODELS:
         raise UserError(f"unknown model {cfg.model!r}; choose one of {', '.join(sorted(MODELS))}")
+    if cfg.max_steps is None or cfg.densify is None:
+        budget = default_budget(cfg.backend)
+        steps = cfg.max_steps if cfg.max_steps is not None else budget.max_steps
+        densify = cfg.densify
+        if densify is None:
+            densify = replace(default_densify(steps), max_gaussians=budget.max_gaussians)
+        cfg = replace(cfg, max_steps=steps, densify=densify)
+    if cfg.max_minutes is not None and not cfg.max_minutes > 0:
+        raise UserError(f"--max-minutes must be positive, got {cfg.max_minutes}")
     for name in ("max_steps", "checkpoint_every", "log_every", "sh_degree_interval", "downscale"):
         if getattr(cfg, name) < 1:
             raise UserError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(cfg, name)}")
@@ -125,7 +154,7 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
     run_name = cfg.run_name or cfg.model
     if not run_name.replace("-", "").replace("_", "").replace(".", "").isalnum() or run_name.startswith("."):
         raise UserError(f"--run must be a plain folder name (letters, digits, - _ .), got {run_name!r}")
-    densify = cfg.densify if cfg.densify is not None else default_densify(cfg.max_steps)
+    densify = cfg.densify
     medium = _model_options(cfg.model, cfg.medium, MEDIUM_MODELS, MediumConfig, "has no medium; the medium options")
     consistency = _model_options(cfg.model, cfg.consistency, CONSISTENCY_MODELS, ConsistencyConfig,
                                  "has no consistency terms; --no-hl/--no-mf/--no-fr and the λs")
@@ -244,6 +273,7 @@ class _Session:
     split_generator: torch.Generator
     # early stopping: best validation loss so far, its step, checks since it last improved
     early: dict[str, Any] = field(default_factory=lambda: {"best": None, "best_step": 0, "bad": 0})
+    trained_s: float = 0.0  # training time of the steps before this process took over (resumed runs)
 
     def payload(self, config: dict[str, Any]) -> dict[str, Any]:
         return {
@@ -255,6 +285,7 @@ class _Session:
             "rng_states": {**global_rng_states(), "sampler": self.sampler.state_dict(),
                            "densify": self.split_generator.get_state()},
             "early_stopping": dict(self.early),
+            "trained_s": self.trained_s,
             "config": config,
             "tool_version": __version__,
         }
@@ -343,8 +374,11 @@ def run(cfg: TrainConfig) -> Path:
          f"{len(test_idx)} test{val_text} views ({dataset.views[0].width}×{dataset.views[0].height}), "
          f"steps {start_step + 1}..{cfg.max_steps}, seed {cfg.seed}")
     t0 = time.perf_counter()
+    trained_before = session.trained_s
     last_ckpt = resume_from
     final_eval: dict[str, float] = {}
+    stopped_by = "max_steps"
+    warm_t = None
     with open(run_dir / METRICS, "a", encoding="utf-8") as metrics_file, _SigintFlag() as sigint, \
             progress() as bar:
         task = bar.add_task(f"train {cfg.run_name}", total=cfg.max_steps, completed=start_step, stats="")
@@ -361,7 +395,15 @@ def run(cfg: TrainConfig) -> Path:
             if validate_now:
                 extra["val_loss"] = validation_loss(session.model, cameras, images, val_idx, cfg, step)
                 if _early_stop_update(session.early, extra["val_loss"], step, cfg):
-                    stopped_at = step
+                    stopped_at, stopped_by = step, "early_stopping"
+            session.trained_s = trained_before + time.perf_counter() - t0
+            if (cfg.max_minutes is not None and stopped_at is None and step < cfg.max_steps
+                    and session.trained_s >= 60 * cfg.max_minutes):
+                stopped_at, stopped_by = step, "max_minutes"
+            if step == start_step + 1:
+                warm_t = time.perf_counter()  # the first step also builds the kernels: leave it out
+            elif step == start_step + 1 + FORECAST_STEPS:
+                _forecast(cfg, step, FORECAST_STEPS / max(time.perf_counter() - warm_t, 1e-9))
             last = step == cfg.max_steps or stopped_at is not None
             evaluate_now = cfg.eval_every and step % cfg.eval_every == 0 and not last
             if step % cfg.log_every == 0 or evaluate_now or validate_now or last:
@@ -381,9 +423,12 @@ def run(cfg: TrainConfig) -> Path:
                 last_ckpt = save_checkpoint(ckpt_dir, step, session.payload(config))
                 prune_checkpoints(ckpt_dir, cfg.keep_checkpoints)
             bar.update(task, completed=step)
-            if stopped_at is not None:
+            if stopped_by == "early_stopping":
                 info(f"train: early stop at step {step}: validation loss has not improved for {cfg.patience} "
                      f"checks (best {session.early['best']:.5f} at step {session.early['best_step']})")
+                break
+            if stopped_by == "max_minutes":
+                info(f"train: time budget of {cfg.max_minutes:g} min reached at step {step} of {cfg.max_steps}")
                 break
             if sigint.raised and step != cfg.max_steps:
                 _write_status(run_dir, record, "interrupted", step=step)
@@ -401,7 +446,8 @@ def run(cfg: TrainConfig) -> Path:
         "wall_s": round(time.perf_counter() - t0, 3),
         "outputs": {"point_cloud": POINT_CLOUD, "metrics": METRICS, **{Path(n).stem: n for n in artifacts},
                     "checkpoint": str(last_ckpt.relative_to(run_dir)) if last_ckpt else None},
-        "result": {"steps": stopped_at or cfg.max_steps, "num_gaussians": session.model.num_gaussians,
+        "result": {"steps": stopped_at or cfg.max_steps, "stopped_by": stopped_by,
+                   "train_s": round(session.trained_s, 3), "num_gaussians": session.model.num_gaussians,
                    **final_eval},
     })
     if val_idx:
@@ -412,6 +458,22 @@ def run(cfg: TrainConfig) -> Path:
     psnr_text = f", test PSNR {final_eval['test_psnr']:.2f} dB" if final_eval.get("test_psnr") is not None else ""
     info(f"train: done, {session.model.num_gaussians} Gaussians{psnr_text} → {run_dir}")
     return run_dir
+
+
+FORECAST_STEPS = 10  # steps timed (after the first) for the expected training time
+
+
+def _forecast(cfg: TrainConfig, step: int, rate: float) -> None:
+    """One line with the expected training time at the rate of the first steps."""
+    remaining = cfg.max_steps - step
+    minutes = remaining / rate / 60
+    text = f"train: {rate:.1f} it/s over the first steps: about {minutes:.1f} min for the {remaining} steps left"
+    if cfg.densify.enabled and step < cfg.densify.refine_stop:
+        cap = f", at most {cfg.densify.max_gaussians} Gaussians" if cfg.densify.max_gaussians else ""
+        text += f" (more as density control adds Gaussians until step {cfg.densify.refine_stop}{cap})"
+    if cfg.max_minutes is not None:
+        text += f"; stops after {cfg.max_minutes:g} min of training"
+    info(text)
 
 
 def _new_session(cfg: TrainConfig, model, dataset, train_idx: list[int]) -> _Session:
@@ -445,6 +507,7 @@ def _restore(session: _Session, cfg: TrainConfig, path: Path, config: dict[str, 
     session.sampler.load_state_dict(rng["sampler"])
     session.split_generator.set_state(rng["densify"])
     session.early = dict(data.get("early_stopping", session.early))
+    session.trained_s = float(data.get("trained_s", 0.0))
     return int(data["step"])
 
 
@@ -624,8 +687,9 @@ def config_from_record(record: dict[str, Any], work: Path) -> TrainConfig:
     return TrainConfig(**kwargs)
 
 
-def load_run(run_dir: Path, device: torch.device | str = "cpu"):
-    """(model, dataset, cfg, step) of a finished or checkpointed run, from its newest checkpoint."""
+def load_run(run_dir: Path, device: torch.device | str = "cpu", *, load_images: bool = True):
+    """(model, dataset, cfg, step) of a finished or checkpointed run, from its newest checkpoint
+    (``load_images=False``: the dataset without its photos, for rendering only)."""
     from dataclasses import replace as dc_replace
 
     from .io.ply import read_gaussian_ply
@@ -640,7 +704,7 @@ def load_run(run_dir: Path, device: torch.device | str = "cpu"):
         raise UserError("the run has no checkpoint yet", run_dir)
     cfg = config_from_record(manifest["config"], run_dir.parent.parent)  # WORK/train/<run>
     work = Path(cfg.work)
-    dataset = load_dataset(work / "calibrate", downscale=cfg.downscale)
+    dataset = load_dataset(work / "calibrate", downscale=cfg.downscale, load_images=load_images)
     build_cfg = cfg
     if cfg.medium is not None:  # the checkpoint replaces the starting medium: skip the haze-lines pass
         build_cfg = dc_replace(cfg, medium=dc_replace(cfg.medium, init="default"))

@@ -10,7 +10,7 @@ import click
 from pipelines import __version__
 
 # Each name is a module in scattercli.commands exposing a click command called ``command``.
-COMMANDS = ("calibrate", "seed", "synth", "train", "dehaze")
+COMMANDS = ("run", "calibrate", "seed", "train", "render", "eval", "synth", "dehaze")
 
 
 class ScatterGroup(click.Group):
@@ -63,14 +63,20 @@ def cli(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
 
     \b
     Stages (each writes WORK/<stage>/manifest.json and is skipped when up to date):
+      run        all of the stages below in one go, resuming where it stopped
       calibrate  camera poses from photos (pycolmap) or an existing COLMAP model
       seed       cleaned SfM point cloud and initial Gaussians (open3d)
-      dehaze     single-image haze-lines: airlight, transmission and restored photos
+      train      3dgs, hybrid (Gaussians + medium) or full (+ the consistency terms)
+      render     images with and without the medium, depth, video, PLY, medium grid
+      eval       PSNR/SSIM/LPIPS, ΔPSNR, colour and depth variance, report.html
+    Tools: synth (synthetic foggy/underwater scenes with ground truth), dehaze (single-image haze-lines).
 
     \b
-    Example:
-      scatter-recon calibrate photos/ -o work/
-      scatter-recon seed work/
+    Example, the whole chain:
+      scatter-recon run photos/ -o work/ --model full
+    or stage by stage:
+      scatter-recon calibrate photos/ -o work/ && scatter-recon seed work/ &&
+      scatter-recon train work/ --model full && scatter-recon render work/ && scatter-recon eval work/
     """
     from pipelines.common.console import set_verbosity
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import pickle
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +12,9 @@ import torch
 from pipelines.common.errors import UserError
 from pipelines.metrics import lpips as lp
 
-EXAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "lpips"
+from .conftest import DATA
+
+EXAMPLES = DATA / "lpips"  # ../shared/data/lpips (or $SCATTER_RECON_SHARED/data/lpips)
 
 
 @pytest.fixture(scope="module")

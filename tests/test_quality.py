@@ -23,7 +23,7 @@ STEPS = 1000
 
 
 def _train_both(scene: Path, work: Path, medium: str) -> dict[str, dict]:
-    from pipelines.evaluate import ground_truth_scores
+    from pipelines.evaluate import score_run
     from pipelines.model.hybrid import MediumConfig
     from pipelines.train import TrainConfig, load_run, run, sh_degree_at
 
@@ -37,8 +37,7 @@ def _train_both(scene: Path, work: Path, medium: str) -> dict[str, dict]:
                                   checkpoint_every=STEPS, medium=medium_cfg))
         trained, dataset, cfg, step = load_run(run_dir)
         degree = sh_degree_at(step, cfg.sh_degree_interval, cfg.max_sh_degree)
-        scores[model] = ground_truth_scores(trained, dataset, scene / "gt", dataset.split("test"),
-                                            sh_degree=degree, backend=BACKEND)
+        scores[model] = score_run(trained, dataset, gt_dir=scene / "gt", sh_degree=degree, backend=BACKEND).metrics
         scores[model]["run_dir"] = run_dir
     return scores
 
@@ -64,7 +63,7 @@ def test_hybrid_separates_the_fog_that_3dgs_bakes_in(fog_runs):
     assert hyb["gt_clean_psnr"] >= ref["gt_clean_psnr"] + 2.0, summary
     assert hyb["gt_depth_absrel"] < ref["gt_depth_absrel"], summary
     assert hyb["airlight_err_max"] <= 0.05, summary
-    assert hyb["test_psnr"] >= ref["test_psnr"] - 0.5, summary
+    assert hyb["psnr"] >= ref["psnr"] - 0.5, summary
 
 
 @pytest.mark.slow
@@ -84,4 +83,4 @@ def test_hybrid_water_separates_the_veil_from_the_surfaces(water_runs):
     assert hyb["gt_clean_psnr_surfaces"] >= ref["gt_clean_psnr_surfaces"] + 2.0, summary
     assert hyb["gt_depth_absrel"] < ref["gt_depth_absrel"], summary
     assert hyb["airlight_err_max"] <= 0.05, summary  # the veiling light
-    assert hyb["test_psnr"] >= ref["test_psnr"] - 0.5, summary
+    assert hyb["psnr"] >= ref["psnr"] - 0.5, summary

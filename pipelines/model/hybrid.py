@@ -206,6 +206,36 @@ class HybridModel(GaussianSplatModel):
         }
         return {"medium.json": info}
 
+    @torch.no_grad()
+    def medium_grid(self, resolution: int) -> dict[str, np.ndarray]:
+        """The field at ``resolution``³ nodes spanning the scene box (corners included), axes x, y, z in that
+        order ([X, Y, Z, 3] arrays), and the global lights. ``sigma_t`` is the extinction of the direct
+        signal (fog: σ_t; water: σ_D), ``sigma_back`` water's back-scatter extinction σ_B."""
+        if resolution < 2:
+            raise ValueError(f"medium grid resolution must be at least 2, got {resolution}")
+        m = self.medium
+        lo, hi = m.box_center - m.box_half, m.box_center + m.box_half
+        axes = [torch.linspace(float(lo[i]), float(hi[i]), resolution, device=lo.device) for i in range(3)]
+        points = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)
+        parts = [m.query(chunk) for chunk in points.split(1 << 16)]
+        shape = (resolution,) * 3 + (3,)
+
+        def grid(name: str) -> np.ndarray:
+            return torch.cat([getattr(p, name) for p in parts]).reshape(shape).float().cpu().numpy()
+
+        def vec(t: Tensor) -> np.ndarray:
+            return t.detach().float().cpu().numpy()
+
+        out = {"kind": np.array(m.kind), "box_min": vec(lo), "box_max": vec(hi),
+               "axis_x": vec(axes[0]), "axis_y": vec(axes[1]), "axis_z": vec(axes[2]),
+               "sigma_t": grid("sigma_direct"), "albedo": grid("albedo"),
+               "ambient": vec(m.ambient), "sun_radiance": vec(m.sun_radiance),
+               "sun_direction": vec(m.sun_direction), "background": vec(m.background),
+               "airlight": vec(m.airlight())}
+        if m.kind == "water":
+            out["sigma_back"] = grid("sigma_back")
+        return out
+
 
 def scene_box(dataset, points: np.ndarray, pad: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned box around the camera centres and the bulk (2-98 %) of the seed points, padded."""

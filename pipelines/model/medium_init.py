@@ -63,7 +63,8 @@ def initial_medium(dataset, cfg) -> MediumInit:
     """The starting airlight and extinction for ``cfg`` (a MediumConfig) on ``dataset``."""
     extent = scene_extent(dataset)
     train_idx = dataset.split("train")
-    picks = _views_for_init(train_idx, cfg.init_views)
+    # a dataset loaded without its photos (rendering a trained run) starts from the defaults
+    picks = _views_for_init(train_idx, cfg.init_views) if dataset.images else []
     shrunk = {i: _shrunk(np.asarray(dataset.images[i], np.float32)) for i in picks}
     up = tuple(float(x) for x in _up_direction(dataset))
     default_sigma = 0.1 / extent

@@ -51,6 +51,8 @@ class Model(Protocol):
     def regularizers(self, render: Render, view: int) -> dict[str, tuple[float, Tensor]]: ...
     def log_values(self) -> dict[str, Any]: ...  # extra metrics.jsonl fields at a logged step
     def artifacts(self) -> dict[str, dict[str, Any]]: ...  # JSON files for the run folder, by name
+    # The medium sampled on a regular grid over its box (arrays for medium.npz), None without a medium.
+    def medium_grid(self, resolution: int) -> dict[str, np.ndarray] | None: ...
     def state_dict(self) -> dict[str, Any]: ...
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
     def to_ply(self) -> GaussianPly: ...
@@ -140,6 +142,9 @@ class GaussianSplatModel:
 
     def artifacts(self) -> dict[str, dict[str, Any]]:
         return {}
+
+    def medium_grid(self, resolution: int) -> dict[str, np.ndarray] | None:
+        return None
 
     def param_groups(self) -> list[dict[str, Any]]:
         lr = self.lrs

@@ -21,7 +21,10 @@ def _model_names() -> list[str]:
               help="What to train (see SPEC §4).")
 @click.option("--run", "run_name", default=None, metavar="NAME",
               help="Output folder WORK/train/NAME (default: the model name).")
-@click.option("--max-steps", type=int, default=30_000, show_default=True, help="Optimiser steps.")
+@click.option("--max-steps", type=int, default=None,
+              help="Optimiser steps [30000 on CUDA (the 3DGS schedule), 3000 on the CPU].")
+@click.option("--max-minutes", type=float, default=None,
+              help="Stop after this much training time, with a final checkpoint and evaluation.")
 @seed_opt
 @click.option("--backend", type=click.Choice(["auto", "cpu", "torch", "cuda"]), default="auto", show_default=True,
               help="Rasterizer: native CPU kernel, plain-torch twin (slow), gsplat on CUDA, or auto.")
@@ -40,7 +43,8 @@ def _model_names() -> list[str]:
 @click.option("--reset-every", type=int, default=None, help="Opacity reset every this many steps [3000, scaled].")
 @click.option("--grad-threshold", type=float, default=None, help="View-space gradient to densify [2e-4].")
 @click.option("--prune-opacity", type=float, default=None, help="Prune below this opacity [0.005].")
-@click.option("--max-gaussians", type=int, default=None, help="Stop growing at this many Gaussians [0: no cap].")
+@click.option("--max-gaussians", type=int, default=None,
+              help="Stop growing at this many Gaussians (0: no cap) [none on CUDA, 50000 on the CPU].")
 @click.option("--learn-background/--fixed-background", default=True, show_default=True,
               help="Learn the background colour (starts at grey) or keep it at grey.")
 @click.option("--medium", "medium_kind", type=click.Choice(["fog", "water"]), default=None,
@@ -76,7 +80,8 @@ def _model_names() -> list[str]:
 @click.option("--resume", is_flag=True, help="Continue an unfinished run from its newest checkpoint.")
 @threads_opt
 @force_opt
-def command(work: Path, model: str, run_name: str | None, max_steps: int, seed: int, backend: str,
+def command(work: Path, model: str, run_name: str | None, max_steps: int | None, max_minutes: float | None,
+            seed: int, backend: str,
             downscale: int, checkpoint_every: int, eval_every: int, log_every: int, sh_degree_interval: int,
             densify: bool, refine_start, refine_stop, refine_every, reset_every, grad_threshold, prune_opacity,
             max_gaussians, learn_background: bool, medium_kind, medium_grid, medium_samples, medium_eval,
@@ -85,8 +90,10 @@ def command(work: Path, model: str, run_name: str | None, max_steps: int, seed: 
             val_views: int, val_every: int, resume: bool, num_threads, force: bool) -> None:
     """Train a model on WORK (needs finished `calibrate` and `seed`); outputs in WORK/train/NAME/.
 
-    Step-counted density-control knobs default to the 3DGS schedule (tuned for 30k steps) compressed in
-    proportion for shorter runs; the resolved values are recorded in train/NAME/manifest.json.
+    Without --max-steps a run takes the device's budget: the 3DGS schedule (30k steps) on CUDA, 3000 steps
+    and at most 50000 Gaussians on the CPU (minutes on a laptop). Step-counted density-control knobs
+    default to the 3DGS schedule (tuned for 30k steps) compressed in proportion for shorter runs; the
+    resolved values are recorded in train/NAME/manifest.json.
     Ctrl-C writes a checkpoint and stops; --resume continues exactly where it stopped.
 
     \b
@@ -105,13 +112,15 @@ def command(work: Path, model: str, run_name: str | None, max_steps: int, seed: 
     from pipelines.model.hybrid import MediumConfig
     from pipelines.model.full import ConsistencyConfig
     from pipelines.model.registry import CONSISTENCY_MODELS, MEDIUM_MODELS
-    from pipelines.train import TrainConfig, default_densify, run
+    from pipelines.train import TrainConfig, default_budget, default_densify, run
 
+    budget = default_budget(backend)
+    max_steps = budget.max_steps if max_steps is None else max_steps
     if max_steps < 1:
         raise UserError(f"--max-steps must be at least 1, got {max_steps}")
     knobs = {"refine_start": refine_start, "refine_stop": refine_stop, "refine_every": refine_every,
              "reset_every": reset_every, "grad_threshold": grad_threshold, "prune_opacity": prune_opacity,
-             "max_gaussians": max_gaussians}
+             "max_gaussians": budget.max_gaussians if max_gaussians is None else max_gaussians}
     try:
         strategy = replace(default_densify(max_steps), enabled=densify,
                            **{k: v for k, v in knobs.items() if v is not None})
@@ -130,7 +139,7 @@ def command(work: Path, model: str, run_name: str | None, max_steps: int, seed: 
     terms.update({k: False for k, off in (("haze_lines", no_hl), ("microflake", no_mf), ("frequency", no_fr)) if off})
     consistency = ConsistencyConfig(**terms) if model in CONSISTENCY_MODELS or terms else None
     run(TrainConfig(work=work, model=model, medium=medium, consistency=consistency, patience=patience,
-                    val_views=val_views, val_every=val_every, run_name=run_name, max_steps=max_steps, seed=seed,
+                    val_views=val_views, val_every=val_every, run_name=run_name, max_steps=max_steps, max_minutes=max_minutes, seed=seed,
                     backend=backend,
                     downscale=downscale, checkpoint_every=checkpoint_every, eval_every=eval_every,
                     log_every=log_every, sh_degree_interval=sh_degree_interval, densify=strategy,

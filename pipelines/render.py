@@ -1,0 +1,230 @@
+"""Stage `render`: every image a trained run can make, a video along a smooth path, the Gaussians, the medium.
+
+Writes ``WORK/render/<run>/``::
+
+    <split>/rgb/<name>.png           what the camera sees (with the medium)
+    <split>/clean/<name>.png         Ĵ, the medium removed
+    <split>/medium/<name>.png        Î_vol, the light the medium adds (black for a model without one)
+    <split>/depth/<name>.npy         float32 z-depth (expected depth of what the ray hits), 0 where nothing is
+    <split>/depth/<name>.png         the same as uint16, depth × ``depth_png_scale`` (in the manifest)
+    <split>/depth_color/<name>.png   colour-mapped depth (one range for the whole split, in the manifest)
+    <split>/transmission/<name>.npy  float32 [H, W, 3] transmission of the direct signal (1 in clear air)
+    <split>/alpha/<name>.png         accumulated opacity of the Gaussians
+    video.mp4                        rgb | clean side by side along ``--path`` (orbit or interp)
+    point_cloud.ply                  the Gaussians, standard 3DGS layout
+    medium.npz                       the medium on a regular grid over its box, and its lights
+    manifest.json
+
+``<name>`` is the image's name from calibrate without its extension. The rendering rate printed and
+recorded is that of the renders alone (files are written after the clock stops).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .common.console import info, progress
+from .common.errors import UserError
+from .common.stage import StageContext, run_stage
+from .common.workspace import find_run
+
+SPLITS = ("test", "train", "all")
+PATHS = ("orbit", "interp", "none")
+
+
+@dataclass
+class RenderConfig:
+    work: Path
+    run_name: str | None = None  # None: the only (or newest finished) train run
+    split: str = "test"
+    path: str = "orbit"  # the video's camera path, or "none" for no video
+    frames: int = 120  # frames of the video
+    fps: float = 30.0
+    medium_resolution: int = 64  # nodes per axis of medium.npz
+    backend: str = "auto"
+    force: bool = False
+
+
+def _check(cfg: RenderConfig) -> None:
+    if cfg.split not in SPLITS:
+        raise UserError(f"--split must be one of {', '.join(SPLITS)}, got {cfg.split!r}")
+    if cfg.path not in PATHS:
+        raise UserError(f"--path must be one of {', '.join(PATHS)}, got {cfg.path!r}")
+    if cfg.frames < 1 or not cfg.fps > 0:
+        raise UserError(f"--frames must be ≥ 1 and --fps > 0, got {cfg.frames} and {cfg.fps}")
+    if cfg.medium_resolution < 2:
+        raise UserError(f"--medium-resolution must be ≥ 2, got {cfg.medium_resolution}")
+
+
+def run(cfg: RenderConfig) -> Path:
+    from dataclasses import replace
+
+    from .common.checkpoint import latest_checkpoint
+    from .train import CKPT_DIR, training_device
+
+    _check(cfg)
+    work = Path(cfg.work)
+    run_dir = find_run(work, cfg.run_name)
+    cfg = replace(cfg, run_name=run_dir.name)
+    device = training_device(cfg.backend)
+    inputs = {"checkpoint": latest_checkpoint(run_dir / CKPT_DIR), "sparse": work / "calibrate" / "sparse"}
+    if inputs["checkpoint"] is None:
+        raise UserError("the run has no checkpoint to render", run_dir)
+    stage_dir = work / "render" / cfg.run_name
+
+    def body(ctx: StageContext) -> None:
+        _render_all(cfg, run_dir, device, ctx)
+
+    out = run_stage(stage_dir, "render", inputs, cfg, body, force=cfg.force)
+    return out
+
+
+def _render_all(cfg: RenderConfig, run_dir: Path, device: torch.device, ctx: StageContext) -> None:
+    from .io import maps
+    from .io.ply import write_gaussian_ply
+    from .train import load_run, sh_degree_at
+
+    model, dataset, tcfg, step = load_run(run_dir, device, load_images=False)
+    degree = sh_degree_at(step, tcfg.sh_degree_interval, tcfg.max_sh_degree)
+    indices = dataset.split(cfg.split)
+    views = [dataset.views[i] for i in indices]
+    lo, hi = depth_range(dataset, indices)
+    scale = depth_png_scale(hi)
+    split_dir = ctx.staging / cfg.split
+    render_s, clipped = 0.0, []
+    with progress() as bar:
+        task = bar.add_task(f"render {cfg.split}", total=len(views))
+        for view in views:
+            t0 = time.perf_counter()
+            out = _render_view(model, view, degree, cfg.backend, device)
+            render_s += time.perf_counter() - t0
+            stem = Path(view.name).stem
+            rgb, clean, medium = (out[k] for k in ("rgb", "clean", "medium"))
+            maps.write_png(split_dir / "rgb" / f"{stem}.png", rgb)
+            maps.write_png(split_dir / "clean" / f"{stem}.png", clean)
+            maps.write_png(split_dir / "medium" / f"{stem}.png", medium)
+            maps.write_png(split_dir / "alpha" / f"{stem}.png", out["alpha"])
+            maps.write_npy(split_dir / "depth" / f"{stem}.npy", out["depth"])
+            maps.write_npy(split_dir / "transmission" / f"{stem}.npy", out["transmission"])
+            clipped.append(maps.write_depth_png16(split_dir / "depth" / f"{stem}.png", out["depth"], scale)
+                           ["clipped_fraction"])
+            colour, _ = maps.colorize_depth(out["depth"], lo, hi)
+            maps.write_png(split_dir / "depth_color" / f"{stem}.png", colour)
+            bar.update(task, advance=1)
+    fps = len(views) / render_s if render_s > 0 else None
+    ctx.timings["render_views_s"] = round(render_s, 4)
+    ctx.outputs.update({"split": cfg.split, "views": str(len(views))})
+    ctx.extra.update({
+        "run": cfg.run_name, "step": step, "sh_degree": degree, "device": device.type,
+        "render_fps": round(fps, 3) if fps else None,
+        "size": [int(views[0].width), int(views[0].height)] if views else None,
+        "depth": {"npy": "float32 z-depth in scene units, 0 where nothing is hit",
+                  "png_scale": scale, "png": "uint16 = round(depth × png_scale), 0 where nothing is hit",
+                  "png_clipped_fraction": max(clipped, default=0.0),
+                  "color_range": [lo, hi], "colormap": "turbo, near = red, far = blue"},
+    })
+
+    if cfg.path != "none":
+        frames, video_fps = _write_video(cfg, model, dataset, degree, device, ctx.staging / "video.mp4")
+        ctx.outputs["video"] = "video.mp4"
+        ctx.extra["video"] = {"path": cfg.path, "frames": frames, "fps": cfg.fps, "layout": "rgb | clean",
+                              "render_fps": round(video_fps, 3) if video_fps else None}
+
+    ply = model.to_ply()
+    write_gaussian_ply(ctx.staging / "point_cloud.ply", ply)
+    ctx.outputs["point_cloud"] = "point_cloud.ply"
+    ctx.extra["gaussians"] = len(ply)
+    grid = model.medium_grid(cfg.medium_resolution)
+    if grid is not None:
+        _write_npz(ctx.staging / "medium.npz", grid)
+        ctx.outputs["medium"] = "medium.npz"
+    rate = f"{fps:.1f} FPS" if fps else "no views"
+    info(f"render: {len(views)} {cfg.split} views of {cfg.run_name} at {rate} (render only, "
+         f"{views[0].width}×{views[0].height})" if views else f"render: no {cfg.split} views")
+    if "video" in ctx.extra:
+        info(f"render: video of {ctx.extra['video']['frames']} frames ({cfg.path}) at "
+             f"{ctx.extra['video']['render_fps'] or 0:.1f} FPS")
+    info(f"render: images in {cfg.split}/{{rgb,clean,medium,depth,depth_color,transmission,alpha}}/, "
+         f"point_cloud.ply{', medium.npz' if grid is not None else ''}"
+         f"{', video.mp4' if 'video' in ctx.outputs else ''} → {Path(cfg.work) / 'render' / cfg.run_name}")
+
+
+@torch.no_grad()
+def _render_view(model, view, sh_degree: int, backend: str, device: torch.device) -> dict[str, np.ndarray]:
+    """The components of one view as numpy arrays (images clamped to [0, 1])."""
+    from .model.registry import camera_from_view
+
+    render = model.render(camera_from_view(view, device), sh_degree=sh_degree, backend=backend, components=True)
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+    def image(t: torch.Tensor) -> np.ndarray:
+        return t.clamp(0, 1).float().cpu().numpy()
+
+    return {"rgb": image(render.rgb), "clean": image(render.clean), "medium": image(render.medium),
+            "alpha": image(render.alpha[..., 0]),
+            "depth": render.depth[..., 0].float().cpu().numpy().astype(np.float32),
+            "transmission": render.transmission.float().cpu().numpy().astype(np.float32)}
+
+
+def _write_video(cfg: RenderConfig, model, dataset, degree: int, device, path: Path) -> tuple[int, float | None]:
+    from .io import maps
+    from .io.video import side_by_side, write_video
+    from .scene.paths import interp_path, orbit_path
+
+    keyframes = [dataset.views[i] for i in dataset.split("train")]
+    make = orbit_path if cfg.path == "orbit" else interp_path
+    path_views = make(keyframes, cfg.frames)
+    clock = {"s": 0.0}
+
+    def frames():
+        with progress() as bar:
+            task = bar.add_task(f"video ({cfg.path})", total=len(path_views))
+            for view in path_views:
+                t0 = time.perf_counter()
+                out = _render_view(model, view, degree, cfg.backend, device)
+                clock["s"] += time.perf_counter() - t0
+                yield side_by_side(maps.to_uint8(out["rgb"]), maps.to_uint8(out["clean"]))
+                bar.update(task, advance=1)
+
+    count = write_video(path, frames(), cfg.fps)
+    return count, (count / clock["s"] if clock["s"] > 0 else None)
+
+
+def depth_range(dataset, indices: list[int]) -> tuple[float, float]:
+    """One colour range for a split's depth maps: the 2nd-98th percentile of the SfM points' depths in
+    those views (so every view shares a colour scale), or (0, 1) without points."""
+    wanted = set(indices)
+    depths = []
+    for track in dataset.tracks:
+        for v in track.view_indices:
+            if int(v) in wanted:
+                m = np.asarray(dataset.views[int(v)].cam_from_world)
+                depths.append(float(m[2, :3] @ track.xyz + m[2, 3]))
+    depths = np.asarray([d for d in depths if d > 0])
+    if len(depths) < 2:
+        return 0.0, 1.0
+    lo, hi = np.percentile(depths, [2, 98])
+    return float(lo), float(max(hi, lo + 1e-6))
+
+
+def depth_png_scale(far: float) -> float:
+    """1000 counts per scene unit (millimetres for a metric scene), divided by 10 until twice the far end of
+    the depth range fits in 16 bits."""
+    scale = 1000.0
+    while scale > 1e-6 and 2 * far * scale > 65535:
+        scale /= 10
+    return scale
+
+
+def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    from .common.atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, **arrays)

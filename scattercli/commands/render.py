@@ -1,0 +1,47 @@
+"""`scatter-recon render`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from ..options import force_opt, threads_opt, workspace_arg
+
+
+@click.command("render")
+@workspace_arg()
+@click.option("--run", "run_name", default=None, metavar="NAME",
+              help="Train run WORK/train/NAME (default: the only, or newest finished, run).")
+@click.option("--split", type=click.Choice(["test", "train", "all"]), default="test", show_default=True,
+              help="Which calibrated views to render.")
+@click.option("--path", "camera_path", type=click.Choice(["orbit", "interp", "none"]), default="orbit",
+              show_default=True,
+              help="Video camera path: a circle fitted to the camera centres, a smooth path through the "
+                   "training cameras in order, or no video.")
+@click.option("--frames", type=int, default=120, show_default=True, help="Frames of the video.")
+@click.option("--fps", type=float, default=30.0, show_default=True, help="Frame rate of the video.")
+@click.option("--medium-resolution", type=int, default=64, show_default=True,
+              help="Nodes per axis of the medium grid in medium.npz.")
+@click.option("--backend", type=click.Choice(["auto", "cpu", "torch", "cuda"]), default="auto", show_default=True,
+              help="Rasterizer (as for train).")
+@threads_opt
+@force_opt
+def command(work: Path, run_name: str | None, split: str, camera_path: str, frames: int, fps: float,
+            medium_resolution: int, backend: str, num_threads: int | None, force: bool) -> None:
+    """Render a trained run into WORK/render/NAME/: images with and without the medium, medium, depth,
+    transmission and alpha per view, a video, the Gaussians (PLY) and the medium grid (NPZ).
+
+    \b
+    Examples:
+      scatter-recon render work/
+      scatter-recon render work/ --run full --split all --path interp --frames 240
+    """
+    import torch
+
+    from pipelines.render import RenderConfig, run
+
+    if num_threads:
+        torch.set_num_threads(num_threads)
+    run(RenderConfig(work=work, run_name=run_name, split=split, path=camera_path, frames=frames, fps=fps,
+                     medium_resolution=medium_resolution, backend=backend, force=force))

@@ -1,0 +1,140 @@
+"""`scatter-recon run`: calibrate → seed → train → render → eval in one command."""
+
+from __future__ import annotations
+
+import importlib
+import shlex
+import time
+from pathlib import Path
+
+import click
+
+from ..options import seed_opt
+
+
+def _stage_args(option: str):
+    return click.option(f"--{option}-args", f"{option}_args", default="", metavar='"OPTIONS"',
+                        help=f"More options for `{option}`, quoted as one string (see `scatter-recon {option} -h`).")
+
+
+@click.command("run")
+@click.argument("images", type=click.Path(path_type=Path), metavar="IMAGES")
+@click.option("-o", "--output", "work", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Workspace folder.")
+@click.option("--colmap", "colmap_model", type=click.Path(path_type=Path), default=None,
+              help="Import this COLMAP model instead of running SfM (as calibrate --colmap).")
+@click.option("--model", default="full", show_default=True, help="What to train (as train --model).")
+@click.option("--medium", "medium_kind", type=click.Choice(["fog", "water"]), default=None,
+              help="Medium of hybrid models [fog].")
+@click.option("--run", "run_name", default=None, metavar="NAME", help="Run name (default: the model name).")
+@click.option("--max-steps", type=int, default=None,
+              help="Training steps [the device's budget: 30000 on CUDA, 3000 on the CPU].")
+@click.option("--max-minutes", type=float, default=None, help="Stop training after this many minutes.")
+@click.option("--downscale", type=int, default=None, help="Train on images divided by this [1].")
+@click.option("--backend", type=click.Choice(["auto", "cpu", "torch", "cuda"]), default="auto", show_default=True,
+              help="Rasterizer for train, render and eval.")
+@seed_opt
+@click.option("--path", "camera_path", type=click.Choice(["orbit", "interp", "none"]), default="orbit",
+              show_default=True, help="Video camera path of render.")
+@click.option("--frames", type=int, default=None, help="Frames of the video [120].")
+@click.option("--gt", "gt_dir", type=click.Path(path_type=Path), default=None,
+              help="Ground truth for eval [gt/ beside IMAGES when there is one].")
+@_stage_args("calibrate")
+@_stage_args("seed")
+@_stage_args("train")
+@_stage_args("render")
+@_stage_args("eval")
+@click.pass_context
+def command(ctx: click.Context, images: Path, work: Path, colmap_model: Path | None, model: str, medium_kind,
+            run_name: str | None, max_steps: int | None, max_minutes: float | None, downscale: int | None,
+            backend: str, seed: int, camera_path: str, frames: int | None, gt_dir: Path | None,
+            calibrate_args: str, seed_args: str, train_args: str, render_args: str, eval_args: str) -> None:
+    """Photos in IMAGES to an evaluated reconstruction in WORK: calibrate, seed, train, render and eval.
+
+    Every stage is skipped when it is already done with the same inputs and options, and an interrupted
+    training run resumes from its last checkpoint, so the same command picks up where it stopped. Any
+    option of a stage goes through its --STAGE-args string. Ends with a summary table and the path of
+    eval/NAME/report.html.
+
+    \b
+    Examples:
+      scatter-recon run photos/ -o work/
+      scatter-recon run photos/ -o work/ --model hybrid --medium water --max-minutes 10
+      scatter-recon run scene/images -o work/ --colmap scene/sparse/0 --train-args "--lambda-hl 2 --no-mf"
+    """
+    from pipelines.common.console import console
+    from pipelines.common.stage import read_manifest
+
+    name = run_name or model
+    opt = _Options()
+    opt.add("--colmap", colmap_model)
+    calibrate = [str(images), "-o", str(work), *opt.take(), "--seed", str(seed), *shlex.split(calibrate_args)]
+    seed_cmd = [str(work), *shlex.split(seed_args)]
+    for flag, value in (("--medium", medium_kind), ("--max-steps", max_steps), ("--max-minutes", max_minutes),
+                        ("--downscale", downscale)):
+        opt.add(flag, value)
+    train = [str(work), "--model", model, "--run", name, "--seed", str(seed), "--backend", backend, *opt.take(),
+             *shlex.split(train_args)]
+    previous = read_manifest(work / "train" / name) or {}
+    if previous.get("status") in ("running", "interrupted") and "--force" not in train:
+        train.append("--resume")
+    opt.add("--frames", frames)
+    render = [str(work), "--run", name, "--path", camera_path, "--backend", backend, *opt.take(),
+              *shlex.split(render_args)]
+    opt.add("--gt", gt_dir)
+    evaluate = [str(work), "--run", name, "--backend", backend, *opt.take(), *shlex.split(eval_args)]
+
+    stages = [("calibrate", calibrate, work / "calibrate"), ("seed", seed_cmd, work / "seed"),
+              ("train", train, work / "train" / name), ("render", render, work / "render" / name),
+              ("eval", evaluate, work / "eval" / name)]
+    done = []
+    for stage, args, out in stages:
+        t0 = time.time()
+        sub = importlib.import_module(f"scattercli.commands.{stage}").command
+        with sub.make_context(f"scatter-recon {stage}", args, parent=ctx) as sub_ctx:
+            sub.invoke(sub_ctx)
+        manifest_path = out / "manifest.json"
+        ran = manifest_path.exists() and manifest_path.stat().st_mtime >= t0
+        done.append((stage, "ran" if ran else "up to date", time.time() - t0, out))
+    _summary(console, done, work / "eval" / name)
+
+
+class _Options:
+    """Collects optional flags given on the command line (left out when not given)."""
+
+    def __init__(self):
+        self.args: list[str] = []
+
+    def add(self, flag: str, value) -> None:
+        if value is not None:
+            self.args += [flag, str(value)]
+
+    def take(self) -> list[str]:
+        args, self.args = self.args, []
+        return args
+
+
+def _summary(console, done, eval_dir: Path) -> None:
+    import json
+
+    from rich.table import Table
+
+    table = Table(title="scatter-recon run", show_lines=False)
+    for column in ("stage", "status", "seconds", "output"):
+        table.add_column(column)
+    for stage, status, seconds, out in done:
+        table.add_row(stage, status, f"{seconds:.1f}", str(out))
+    console.print(table)
+    metrics_path = eval_dir / "metrics.json"
+    if metrics_path.exists():
+        from pipelines.io.report import format_value
+
+        metrics = json.loads(metrics_path.read_text(encoding="utf-8"))
+        keys = [k for k in ("psnr", "ssim", "lpips", "delta_psnr", "color_var", "depth_var", "gt_clean_psnr",
+                            "gt_depth_absrel", "airlight_err") if metrics.get(k) is not None]
+        scores = Table(title=f"eval ({metrics.get('run')}, step {metrics.get('step')})")
+        for key in keys:
+            scores.add_column(key)
+        scores.add_row(*(format_value(k, metrics[k]) for k in keys))
+        console.print(scores)
+    console.print(f"report: {eval_dir / 'report.html'}", highlight=False, soft_wrap=True)
