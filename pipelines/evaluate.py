@@ -131,6 +131,7 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
                 if gt_dir is not None:
                     for key, value in (("gt_clean", read_gt_clean(gt_dir, view.name)),
                                        ("gt_depth", read_gt_depth(gt_dir, view.name))):
+                        value = gt_at_size(value, *rgb.shape[:2], gt_dir, view.name)
                         if value is not None:
                             images[view.name][key] = value
         if i in by_view:
@@ -174,12 +175,9 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
 def _gt_view(clean: torch.Tensor, depth: np.ndarray, gt_dir: Path, name: str, ssim, read_gt_clean, read_gt_depth,
              depth_absrel) -> dict[str, Any]:
     out: dict[str, Any] = {}
-    truth = read_gt_clean(gt_dir, name)
-    true_depth = read_gt_depth(gt_dir, name)
-    for what, value in (("clean", truth), ("depth", true_depth)):
-        if value is not None and tuple(value.shape[:2]) != tuple(clean.shape[:2]):
-            raise UserError(f"ground-truth {what} of {name} is {value.shape[1]}×{value.shape[0]} but the render is "
-                            f"{clean.shape[1]}×{clean.shape[0]} (trained with --downscale?)", gt_dir)
+    height, width = clean.shape[:2]
+    truth = gt_at_size(read_gt_clean(gt_dir, name), height, width, gt_dir, name)
+    true_depth = gt_at_size(read_gt_depth(gt_dir, name), height, width, gt_dir, name)
     if truth is not None:
         truth_t = torch.from_numpy(truth)
         out["gt_clean_psnr"] = psnr_capped(clean, truth_t)
@@ -191,6 +189,24 @@ def _gt_view(clean: torch.Tensor, depth: np.ndarray, gt_dir: Path, name: str, ss
         absrel, fraction = depth_absrel(depth, true_depth, depth > 0)
         out["gt_depth_absrel"], out["gt_depth_fraction"] = absrel, fraction
     return out
+
+
+def gt_at_size(value: np.ndarray | None, height: int, width: int, gt_dir: Path, name: str) -> np.ndarray | None:
+    """Ground truth at the render's size. A run trained with ``--downscale s`` renders (W // s) × (H // s):
+    the clean image is shrunk as the photos were (area averaging), the depth by s × s blocks (their mean,
+    or inf where any of the block sees nothing). Any other mismatch is a UserError."""
+    if value is None or tuple(value.shape[:2]) == (height, width):
+        return value
+    import cv2
+
+    factor = value.shape[1] // width
+    if factor < 2 or value.shape[1] // factor != width or value.shape[0] // factor != height:
+        raise UserError(f"ground truth of {name} is {value.shape[1]}×{value.shape[0]}, the render {width}×{height}",
+                        gt_dir)
+    if value.ndim == 3:
+        return cv2.resize(value, (width, height), interpolation=cv2.INTER_AREA)
+    blocks = value[:height * factor, :width * factor].reshape(height, factor, width, factor)
+    return blocks.mean(axis=(1, 3)).astype(np.float32)  # a block with an inf stays inf
 
 
 def _mean(rows: list[dict[str, Any]], key: str) -> float | None:

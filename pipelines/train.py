@@ -292,6 +292,14 @@ class _Session:
 
 
 def run(cfg: TrainConfig) -> Path:
+    threads = torch.get_num_threads()
+    try:
+        return _run(cfg)
+    finally:  # --num-threads holds for this run only (the process may go on: `run`, tests, notebooks)
+        torch.set_num_threads(threads)
+
+
+def _run(cfg: TrainConfig) -> Path:
     cfg = resolve(cfg)
     device = training_device(cfg.backend)  # before anything is written: a bad --backend leaves no trace
     work = Path(cfg.work)
@@ -402,7 +410,7 @@ def run(cfg: TrainConfig) -> Path:
                 stopped_at, stopped_by = step, "max_minutes"
             if step == start_step + 1:
                 warm_t = time.perf_counter()  # the first step also builds the kernels: leave it out
-            elif step == start_step + 1 + FORECAST_STEPS:
+            elif step == start_step + 1 + FORECAST_STEPS and cfg.max_steps - step >= FORECAST_MIN_LEFT:
                 _forecast(cfg, step, FORECAST_STEPS / max(time.perf_counter() - warm_t, 1e-9))
             last = step == cfg.max_steps or stopped_at is not None
             evaluate_now = cfg.eval_every and step % cfg.eval_every == 0 and not last
@@ -461,6 +469,7 @@ def run(cfg: TrainConfig) -> Path:
 
 
 FORECAST_STEPS = 10  # steps timed (after the first) for the expected training time
+FORECAST_MIN_LEFT = 100  # ... printed when at least this many steps are left
 
 
 def _forecast(cfg: TrainConfig, step: int, rate: float) -> None:

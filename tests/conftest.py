@@ -9,6 +9,15 @@ import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+
+# Under pytest-xdist (`make test` runs two workers), the cores are shared out between the workers, and
+# the processes the tests start inherit the same share, so that threads never outnumber the cores.
+if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
+    _share = str(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
+    os.environ.setdefault("OMP_NUM_THREADS", _share)
+    import torch
+
+    torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 SHARED = Path(os.environ.get("SCATTER_RECON_SHARED", REPO.parent / "shared"))
 DATA = SHARED / "data"
 
@@ -94,3 +103,16 @@ def _default_verbosity():
     set_verbosity(0)
     yield
     set_verbosity(0)
+
+
+# The longest files first: with `--dist loadfile` each file runs on one worker, so a long file that is
+# handed out last would leave the other worker idle at the end.
+_LONGEST_FIRST = ("test_quality.py", "test_calibrate.py", "test_train.py", "test_dehaze.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    def rank(item) -> int:
+        name = Path(str(item.fspath)).name
+        return _LONGEST_FIRST.index(name) if name in _LONGEST_FIRST else len(_LONGEST_FIRST)
+
+    items.sort(key=rank)  # stable: the order inside a file is kept

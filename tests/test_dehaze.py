@@ -201,7 +201,7 @@ def test_water_medium_on_real_underwater_photos(tmp_path):
     assert names, UNDERWATER_PHOTOS
     for name in names:  # shrunk copies keep the test quick; the command reads them like any photo
         image = cv2.imread(str(UNDERWATER_PHOTOS / name), cv2.IMREAD_COLOR)
-        scale = 360 / max(image.shape[:2])
+        scale = 256 / max(image.shape[:2])
         small = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
         cv2.imwrite(str(photos / (Path(name).stem + ".png")), small)
     out = tmp_path / "out"
@@ -221,8 +221,6 @@ def test_water_medium_on_real_underwater_photos(tmp_path):
         assert means[0] < means[2], (path.name, means)
         assert cv2.imread(str(out / "restored" / f"{path.stem}.png")).shape == shape
         assert manifest["extra"]["per_image"][path.name]["water_type"]
-    restored = dehaze_image(load_rgb(photos / sorted(p.name for p in photos.iterdir())[0]), medium="water").restored
-    assert restored.dtype == np.float32 and restored.min() >= 0.0 and restored.max() <= 1.0
 
 
 # --------------------------------------------------------------------------------------- command

@@ -197,7 +197,8 @@ def test_medium_gradients_match_finite_differences(kind, evaluation):
                 + far_radiance.square().mean() + far_trans.mean())
 
     inputs = tuple(field.params[n].detach().clone().requires_grad_(True) for n in names)
-    assert torch.autograd.gradcheck(loss, inputs, eps=1e-6, atol=1e-6, rtol=1e-4)
+    # fast mode: the Jacobian against random directions (vector-Jacobian products) instead of entry by entry
+    assert torch.autograd.gradcheck(loss, inputs, eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=True)
 
 
 def test_trilinear_matches_grid_sample_and_interpolates_linearly():

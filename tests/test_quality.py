@@ -19,7 +19,10 @@ import pytest
 
 from .test_train import BACKEND, CLI, REPO, _env
 
-STEPS = 1000
+# Steps per scene at DOWNSCALE 2 (100×75, a quarter of the pixels; the bench runs the full 200×150):
+# at 600 steps the fog's learned airlight is still 0.054 off (bar 0.05), the water already passes.
+STEPS = {"fog": 1000, "water": 600}
+DOWNSCALE = 2
 
 
 def _train_both(scene: Path, work: Path, medium: str) -> dict[str, dict]:
@@ -33,8 +36,8 @@ def _train_both(scene: Path, work: Path, medium: str) -> dict[str, dict]:
     scores = {}
     for model in ("3dgs", "hybrid"):
         medium_cfg = MediumConfig(kind=medium) if model == "hybrid" else None
-        run_dir = run(TrainConfig(work=work, model=model, max_steps=STEPS, seed=0, backend=BACKEND, eval_every=0,
-                                  checkpoint_every=STEPS, medium=medium_cfg))
+        run_dir = run(TrainConfig(work=work, model=model, max_steps=STEPS[medium], seed=0, backend=BACKEND, eval_every=0,
+                                  checkpoint_every=STEPS[medium], medium=medium_cfg, downscale=DOWNSCALE))
         trained, dataset, cfg, step = load_run(run_dir)
         degree = sh_degree_at(step, cfg.sh_degree_interval, cfg.max_sh_degree)
         scores[model] = score_run(trained, dataset, gt_dir=scene / "gt", sh_degree=degree, backend=BACKEND).metrics

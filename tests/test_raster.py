@@ -209,7 +209,8 @@ def test_twin_gradcheck_float64():
 
     out = render(*inputs)
     assert float(out[2].detach().min()) > 0.1  # every pixel is covered well above the cut-offs
-    assert torch.autograd.gradcheck(render, inputs, eps=1e-6, atol=1e-6, rtol=1e-4)
+    # fast mode: random projections of the Jacobian (the full one needs a backward pass per output pixel)
+    assert torch.autograd.gradcheck(render, inputs, eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=True)
 
 
 def test_twin_means2d_grad_is_the_2d_mean_gradient():

@@ -322,11 +322,13 @@ def test_run_chain_end_to_end_then_resumes_after_an_interrupt(scene, tmp_path):
     assert json.loads((work / "train" / "3dgs" / "manifest.json").read_text())["status"] == "interrupted"
     assert not (work / "render").exists()
 
-    done = subprocess.run(args, env=_env(), capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr
-    assert "resumed from" in done.stderr and "up to date" in done.stderr  # calibrate and seed skipped
+    from scattercli.main import cli
+
+    done = CliRunner().invoke(cli, args[len(CLI):])  # the same command again, in this process
+    assert done.exit_code == 0, done.output
+    assert "resumed from" in done.output and "up to date" in done.output  # calibrate and seed skipped
     report = work / "eval" / "3dgs" / "report.html"
-    assert report.is_file() and str(report) in done.stderr.replace("\n", "")
+    assert report.is_file() and str(report) in done.output.replace("\n", "")
     manifest = json.loads((work / "train" / "3dgs" / "manifest.json").read_text())
     assert manifest["status"] == "done" and manifest["result"]["steps"] == 400
     assert (work / "render" / "3dgs" / "video.mp4").is_file()
