@@ -201,8 +201,9 @@ def gt_at_size(value: np.ndarray | None, height: int, width: int, gt_dir: Path, 
 
     factor = value.shape[1] // width
     if factor < 2 or value.shape[1] // factor != width or value.shape[0] // factor != height:
-        raise UserError(f"ground truth of {name} is {value.shape[1]}×{value.shape[0]}, the render {width}×{height}",
-                        gt_dir)
+        raise UserError(f"ground truth of {name} is {value.shape[1]}×{value.shape[0]}, the render {width}×{height}: "
+                        "ground truth scores only a calibration that imported the scene's own model "
+                        "(calibrate --colmap)", gt_dir)
     if value.ndim == 3:
         return cv2.resize(value, (width, height), interpolation=cv2.INTER_AREA)
     blocks = value[:height * factor, :width * factor].reshape(height, factor, width, factor)
@@ -228,7 +229,9 @@ def run(cfg: EvalConfig) -> Path:
 
     work = Path(cfg.work)
     run_dir = find_run(work, cfg.run_name)
-    gt = Path(cfg.gt) if cfg.gt is not None else default_gt_dir(work)
+    gt, gt_note = (Path(cfg.gt), None) if cfg.gt is not None else default_gt_dir(work)
+    if gt_note:
+        info(f"eval: {gt_note}")
     cfg = replace(cfg, run_name=run_dir.name, gt=gt)
     if cfg.min_views < 2:
         raise UserError(f"--min-views must be at least 2, got {cfg.min_views}")
@@ -242,7 +245,7 @@ def run(cfg: EvalConfig) -> Path:
               "images": work / "calibrate" / "images", "gt": gt}
 
     def body(ctx: StageContext) -> None:
-        _evaluate(cfg, run_dir, device, ctx)
+        _evaluate(cfg, run_dir, device, ctx, gt_note)
 
     return run_stage(work / "eval" / cfg.run_name, "eval", inputs, cfg, body, force=cfg.force)
 
@@ -260,7 +263,8 @@ def _load_lpips(wanted: bool) -> tuple[Any, str | None]:
         return None, f"weights not found; {lp.HOW_TO_GET}"
 
 
-def _evaluate(cfg: EvalConfig, run_dir: Path, device: torch.device, ctx: StageContext) -> None:
+def _evaluate(cfg: EvalConfig, run_dir: Path, device: torch.device, ctx: StageContext,
+              gt_note: str | None = None) -> None:
     from .io import maps
     from .io.report import write_report
     from .render import depth_range
@@ -275,6 +279,8 @@ def _evaluate(cfg: EvalConfig, run_dir: Path, device: torch.device, ctx: StageCo
     metrics = {"run": cfg.run_name, "model": tcfg.model, "step": step, **scores.metrics}
     if lpips_note:
         metrics["lpips_note"] = lpips_note
+    if gt_note:
+        metrics["gt_note"] = gt_note
     out = ctx.staging
     from .common import atomic
 
@@ -298,7 +304,7 @@ def _evaluate(cfg: EvalConfig, run_dir: Path, device: torch.device, ctx: StageCo
         shown_metrics["lpips_note"] = lpips_note
     notes = [f"run {cfg.run_name} ({tcfg.model}), step {step}, {len(scores.per_view)} test views, "
              f"{dataset.views[0].width}×{dataset.views[0].height}",
-             f"ground truth: {cfg.gt}" if cfg.gt else "no ground truth (pass --gt DIR for synthetic scenes)"]
+             f"ground truth: {cfg.gt}" if cfg.gt else (gt_note or "no ground truth (--gt DIR for synthetic scenes)")]
     report = write_report(out, title=f"scatter-recon eval: {cfg.run_name}", metrics=shown_metrics,
                           per_view=scores.per_view, curves=curves, grids=grids, notes=notes)
     ctx.outputs.update({"metrics": "metrics.json", "per_view": "per_view.json", "report": report.name})

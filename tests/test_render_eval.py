@@ -333,3 +333,17 @@ def test_run_chain_end_to_end_then_resumes_after_an_interrupt(scene, tmp_path):
     assert manifest["status"] == "done" and manifest["result"]["steps"] == 400
     assert (work / "render" / "3dgs" / "video.mp4").is_file()
     assert json.loads((work / "eval" / "3dgs" / "metrics.json").read_text())["psnr"] > 10
+
+
+def test_ground_truth_beside_the_photos_scores_only_an_imported_model(scene, tmp_path):
+    from pipelines.common.atomic import write_json
+    from pipelines.common.workspace import default_gt_dir
+
+    work = tmp_path / "work"
+    record = {"stage": "calibrate", "status": "done", "config": {"images": str(scene / "images"), "colmap": None}}
+    write_json(work / "calibrate" / "manifest.json", record)
+    gt, note = default_gt_dir(work)
+    assert gt is None and "SfM" in note and str(scene / "gt") in note
+    record["config"]["colmap"] = str(_sparse(scene))
+    write_json(work / "calibrate" / "manifest.json", record)
+    assert default_gt_dir(work) == (scene / "gt", None)

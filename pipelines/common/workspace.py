@@ -40,11 +40,18 @@ def find_run(work: Path, name: str | None) -> Path:
     return run_dir
 
 
-def default_gt_dir(work: Path) -> Path | None:
-    """The ``gt/`` folder beside the photos calibrate read (the layout ``synth`` writes), if there is one."""
+def default_gt_dir(work: Path) -> tuple[Path | None, str | None]:
+    """The ``gt/`` folder beside the photos calibrate read (the layout ``synth`` writes), and why it is not
+    used when it is not: ground truth is pixel-aligned with the scene's own cameras, so it scores a run
+    only when calibrate imported the scene's model (``--colmap``); SfM poses are in a frame of their own
+    and the undistorted images are cropped."""
     manifest = read_manifest(Path(work) / "calibrate") or {}
-    images = (manifest.get("config") or {}).get("images")
-    if not images:
-        return None
+    config = manifest.get("config") or {}
+    images = config.get("images")
+    if not images or not (Path(images).parent / "gt").is_dir():
+        return None, None
     gt = Path(images).parent / "gt"
-    return gt if gt.is_dir() else None
+    if config.get("colmap") is None:
+        return None, (f"{gt} not used: the poses come from SfM, not from the scene's own model, so the ground "
+                      "truth is not aligned with them (calibrate --colmap imports the model; --gt forces it)")
+    return gt, None
