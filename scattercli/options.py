@@ -20,6 +20,17 @@ backend_opt = click.option(
     show_default=True,
     help="Rasterizer: native CPU kernel, gsplat on CUDA, or auto (CUDA when present).",
 )
+raster_backend_opt = click.option(
+    "--backend",
+    type=click.Choice(["auto", "cpu", "torch", "cuda"]),
+    default="auto",
+    show_default=True,
+    help="Rasterizer: native CPU kernel, plain-torch twin (slow), gsplat on CUDA, or auto (as for train).",
+)
+trained_run_opt = click.option(
+    "--run", "run_name", default=None, metavar="NAME",
+    help="Train run WORK/train/NAME (default: the only, or newest finished, run).",
+)
 threads_opt = click.option(
     "--num-threads", type=int, default=None, help="CPU threads (default: all cores)."
 )

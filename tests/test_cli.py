@@ -24,6 +24,10 @@ def test_top_level_help_lists_every_command():
         assert name in result.output
     for flag in ("--verbose", "--quiet", "--debug", "--version"):
         assert flag in result.output
+    # one line of the whole chain, and the chain stage by stage
+    assert "scatter-recon run photos/ -o work/" in result.output
+    for stage in ("calibrate", "seed", "train", "render", "eval"):
+        assert f"scatter-recon {stage} " in result.output, stage
 
 
 @pytest.mark.parametrize("name", COMMANDS)

@@ -6,13 +6,12 @@ from pathlib import Path
 
 import click
 
-from ..options import force_opt, threads_opt, workspace_arg
+from ..options import force_opt, raster_backend_opt, threads_opt, trained_run_opt, workspace_arg
 
 
 @click.command("eval")
 @workspace_arg()
-@click.option("--run", "run_name", default=None, metavar="NAME",
-              help="Train run WORK/train/NAME (default: the only, or newest finished, run).")
+@trained_run_opt
 @click.option("--gt", "gt_dir", type=click.Path(path_type=Path), default=None,
               help="Ground truth in the layout synth writes (clean/, depth/, medium.json) [gt/ beside the photos].")
 @click.option("--compare", "compare_runs", multiple=True, metavar="RUN",
@@ -20,8 +19,7 @@ from ..options import force_opt, threads_opt, workspace_arg
 @click.option("--lpips/--no-lpips", default=True, show_default=True, help="Compute LPIPS (AlexNet).")
 @click.option("--min-views", type=int, default=3, show_default=True,
               help="Consistency metrics over SfM anchors seen in at least this many views.")
-@click.option("--backend", type=click.Choice(["auto", "cpu", "torch", "cuda"]), default="auto", show_default=True,
-              help="Rasterizer (as for train).")
+@raster_backend_opt
 @threads_opt
 @force_opt
 def command(work: Path, run_name: str | None, gt_dir: Path | None, compare_runs: tuple[str, ...], lpips: bool,

@@ -6,13 +6,12 @@ from pathlib import Path
 
 import click
 
-from ..options import force_opt, threads_opt, workspace_arg
+from ..options import force_opt, raster_backend_opt, threads_opt, trained_run_opt, workspace_arg
 
 
 @click.command("render")
 @workspace_arg()
-@click.option("--run", "run_name", default=None, metavar="NAME",
-              help="Train run WORK/train/NAME (default: the only, or newest finished, run).")
+@trained_run_opt
 @click.option("--split", type=click.Choice(["test", "train", "all"]), default="test", show_default=True,
               help="Which calibrated views to render.")
 @click.option("--path", "camera_path", type=click.Choice(["orbit", "interp", "none"]), default="orbit",
@@ -23,8 +22,7 @@ from ..options import force_opt, threads_opt, workspace_arg
 @click.option("--fps", type=float, default=30.0, show_default=True, help="Frame rate of the video.")
 @click.option("--medium-resolution", type=int, default=64, show_default=True,
               help="Nodes per axis of the medium grid in medium.npz.")
-@click.option("--backend", type=click.Choice(["auto", "cpu", "torch", "cuda"]), default="auto", show_default=True,
-              help="Rasterizer (as for train).")
+@raster_backend_opt
 @threads_opt
 @force_opt
 def command(work: Path, run_name: str | None, split: str, camera_path: str, frames: int, fps: float,
