@@ -336,3 +336,22 @@ def test_cuda_training_matches_cpu_training(scene, tmp_path):
         manifest = json.loads((run_dir / "manifest.json").read_text())
         results[backend] = manifest["result"]["test_psnr"]
     assert abs(results["cpu"] - results["cuda"]) < 0.5, results
+
+
+def test_max_minutes_stops_like_a_finished_run_and_cpu_budget_is_the_default(scene, tmp_path):
+    from pipelines.train import BUDGETS, TrainConfig, resolve, run
+
+    work = _copy_scene(scene, tmp_path)
+    run_dir = run(_cfg(work, max_steps=5000, max_minutes=1e-4))  # 6 ms: stops after its first steps
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    result = manifest["result"]
+    assert manifest["status"] == "done" and result["stopped_by"] == "max_minutes"
+    assert 1 <= result["steps"] < 5000 and result["test_psnr"] is not None and result["train_s"] >= 0.006
+    assert latest_checkpoint(run_dir / "ckpts").name == f"step-{result['steps']:09d}.pt"
+    with pytest.raises(UserError, match="--max-minutes"):
+        run(_cfg(_copy_scene(scene, tmp_path / "b"), max_minutes=0.0))
+    if not torch.cuda.is_available():
+        cfg = resolve(TrainConfig(work=work))
+        assert cfg.max_steps == BUDGETS["cpu"].max_steps == 3000
+        assert cfg.densify.max_gaussians == BUDGETS["cpu"].max_gaussians == 50_000
+        assert cfg.densify.refine_stop == 1500  # the 3DGS schedule compressed to 3000 steps
