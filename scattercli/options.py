@@ -36,6 +36,15 @@ threads_opt = click.option(
 )
 
 
+images_arg = click.argument("images", type=click.Path(path_type=Path), metavar="IMAGES")
+
+
+def output_opt(dest: str, help: str):
+    """The required ``-o/--output`` folder, passed to the command as ``dest``."""
+    return click.option("-o", "--output", dest, type=click.Path(file_okay=False, path_type=Path), required=True,
+                        help=help)
+
+
 def workspace_arg(exists: bool = False):
     return click.argument(
         "work", type=click.Path(file_okay=False, path_type=Path, exists=exists), metavar="WORK"

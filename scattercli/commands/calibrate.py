@@ -6,13 +6,12 @@ from pathlib import Path
 
 import click
 
-from ..options import force_opt, seed_opt, threads_opt
+from ..options import force_opt, images_arg, output_opt, seed_opt, threads_opt
 
 
 @click.command("calibrate")
-@click.argument("images", type=click.Path(path_type=Path), metavar="IMAGES")
-@click.option("-o", "--output", "work", type=click.Path(file_okay=False, path_type=Path), required=True,
-              help="Workspace folder (calibrate/ is written inside it).")
+@images_arg
+@output_opt("work", "Workspace folder (calibrate/ is written inside it).")
 @click.option("--colmap", "colmap_model", type=click.Path(path_type=Path), default=None,
               help="Import this COLMAP model (sparse folder, bin or txt) instead of running SfM.")
 @click.option("--matcher", type=click.Choice(["auto", "exhaustive", "sequential"]), default="auto", show_default=True,

@@ -6,13 +6,12 @@ from pathlib import Path
 
 import click
 
-from ..options import force_opt
+from ..options import force_opt, images_arg, output_opt
 
 
 @click.command("dehaze")
-@click.argument("images", type=click.Path(path_type=Path), metavar="IMAGES")
-@click.option("-o", "--output", "out", type=click.Path(file_okay=False, path_type=Path), required=True,
-              help="Output folder (restored/, transmission/, airlight.json, manifest.json).")
+@images_arg
+@output_opt("out", "Output folder (restored/, transmission/, airlight.json, manifest.json).")
 @click.option("--medium", type=click.Choice(["fog", "water"]), default="fog", show_default=True,
               help="fog: one transmission for all channels; water: per-channel, t_c = t_B^(β_c/β_B).")
 @click.option("--t-min", type=float, default=0.1, show_default=True,

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import click
 
-from ..options import seed_opt
+from ..options import images_arg, output_opt, seed_opt
 
 
 def _stage_args(option: str):
@@ -18,9 +18,8 @@ def _stage_args(option: str):
 
 
 @click.command("run")
-@click.argument("images", type=click.Path(path_type=Path), metavar="IMAGES")
-@click.option("-o", "--output", "work", type=click.Path(file_okay=False, path_type=Path), required=True,
-              help="Workspace folder.")
+@images_arg
+@output_opt("work", "Workspace folder.")
 @click.option("--colmap", "colmap_model", type=click.Path(path_type=Path), default=None,
               help="Import this COLMAP model instead of running SfM (as calibrate --colmap).")
 @click.option("--model", default="full", show_default=True, help="What to train (as train --model).")
