@@ -92,7 +92,7 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
     truth when ``gt_dir`` is given. ``lpips``: a loaded `metrics.lpips.LPIPS`, or None to leave it out."""
     from .losses import ssim
     from .metrics.consistency import backproject, color_variance, delta_psnr, depth_variance
-    from .metrics.groundtruth import depth_absrel, read_gt_airlight, read_gt_clean, read_gt_depth
+    from .metrics.groundtruth import read_gt_airlight, read_gt_clean, read_gt_depth
     from .metrics.lpips import MIN_SIDE as LPIPS_MIN_SIDE  # AlexNet's pooling leaves nothing of less
     from .model.registry import camera_from_view
 
@@ -122,8 +122,7 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
             if lpips is not None and min(rgb.shape[:2]) >= LPIPS_MIN_SIDE:
                 row["lpips"] = float(lpips(rgb, photo))
             if gt_dir is not None:
-                row.update(_gt_view(clean, depth.numpy(), gt_dir, view.name, ssim, read_gt_clean, read_gt_depth,
-                                    depth_absrel))
+                row.update(_gt_view(clean, depth.numpy(), gt_dir, view.name))
             per_view.append(row)
             if keep_images:
                 images[view.name] = {"input": photo.numpy(), "render": rgb.numpy(), "clean": clean.numpy(),
@@ -172,8 +171,11 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
     return Scores(metrics=metrics, per_view=per_view, images=images)
 
 
-def _gt_view(clean: torch.Tensor, depth: np.ndarray, gt_dir: Path, name: str, ssim, read_gt_clean, read_gt_depth,
-             depth_absrel) -> dict[str, Any]:
+def _gt_view(clean: torch.Tensor, depth: np.ndarray, gt_dir: Path, name: str) -> dict[str, Any]:
+    """One test view's clean render and depth against its ground truth."""
+    from .losses import ssim
+    from .metrics.groundtruth import depth_absrel, read_gt_clean, read_gt_depth
+
     out: dict[str, Any] = {}
     height, width = clean.shape[:2]
     truth = gt_at_size(read_gt_clean(gt_dir, name), height, width, gt_dir, name)
@@ -235,11 +237,8 @@ def run(cfg: EvalConfig) -> Path:
     cfg = replace(cfg, run_name=run_dir.name, gt=gt)
     if cfg.min_views < 2:
         raise UserError(f"--min-views must be at least 2, got {cfg.min_views}")
-    if gt is not None:
-        from .scene.dataset import load_dataset
-
-        names = load_dataset(work / "calibrate", load_images=False)
-        check_gt(gt, [names.views[i].name for i in names.split("test")])
+    if gt is not None and not gt.is_dir():
+        raise UserError("ground-truth folder not found", gt)
     device = training_device(cfg.backend)
     inputs = {"checkpoint": latest_checkpoint(run_dir / CKPT_DIR), "sparse": work / "calibrate" / "sparse",
               "images": work / "calibrate" / "images", "gt": gt}
@@ -271,6 +270,8 @@ def _evaluate(cfg: EvalConfig, run_dir: Path, device: torch.device, ctx: StageCo
     from .train import METRICS, load_run, sh_degree_at
 
     model, dataset, tcfg, step = load_run(run_dir, device)
+    if cfg.gt is not None:
+        check_gt(cfg.gt, [dataset.views[i].name for i in dataset.split("test")])
     degree = sh_degree_at(step, tcfg.sh_degree_interval, tcfg.max_sh_degree)
     net, lpips_note = _load_lpips(cfg.lpips)
     with ctx.timed("score"):
@@ -337,7 +338,6 @@ def _read_curves(path: Path) -> list[dict[str, Any]]:
 def compare(work: Path, runs: list[str], **options) -> Path:
     """Evaluate each run (skipped when up to date) and write WORK/eval/compare.{md,json}; returns the .md."""
     from .common import atomic
-    from .common.stage import read_manifest
     from .io.report import compare_table
 
     if len(runs) < 2:
@@ -347,7 +347,6 @@ def compare(work: Path, runs: list[str], **options) -> Path:
     for name in runs:
         stage = run(EvalConfig(work=work, run_name=name, **options))
         table[name] = json.loads((stage / "metrics.json").read_text(encoding="utf-8"))
-        read_manifest(stage)
     markdown, columns, rows = compare_table(table)
     atomic.write_text(work / "eval" / "compare.md", markdown)
     atomic.write_json(work / "eval" / "compare.json", {"runs": runs, "columns": columns, "rows": rows,

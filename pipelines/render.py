@@ -80,8 +80,7 @@ def run(cfg: RenderConfig) -> Path:
     def body(ctx: StageContext) -> None:
         _render_all(cfg, run_dir, device, ctx)
 
-    out = run_stage(stage_dir, "render", inputs, cfg, body, force=cfg.force)
-    return out
+    return run_stage(stage_dir, "render", inputs, cfg, body, force=cfg.force)
 
 
 def _render_all(cfg: RenderConfig, run_dir: Path, device: torch.device, ctx: StageContext) -> None:
@@ -168,8 +167,8 @@ def _render_view(model, view, sh_degree: int, backend: str, device: torch.device
 
     return {"rgb": image(render.rgb), "clean": image(render.clean), "medium": image(render.medium),
             "alpha": image(render.alpha[..., 0]),
-            "depth": render.depth[..., 0].float().cpu().numpy().astype(np.float32),
-            "transmission": render.transmission.float().cpu().numpy().astype(np.float32)}
+            "depth": render.depth[..., 0].float().cpu().numpy(),
+            "transmission": render.transmission.float().cpu().numpy()}
 
 
 def _write_video(cfg: RenderConfig, model, dataset, degree: int, device, path: Path) -> tuple[int, float | None]:
