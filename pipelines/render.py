@@ -103,13 +103,10 @@ def _render_all(cfg: RenderConfig, run_dir: Path, device: torch.device, ctx: Sta
             out = _render_view(model, view, degree, cfg.backend, device)
             render_s += time.perf_counter() - t0
             stem = Path(view.name).stem
-            rgb, clean, medium = (out[k] for k in ("rgb", "clean", "medium"))
-            maps.write_png(split_dir / "rgb" / f"{stem}.png", rgb)
-            maps.write_png(split_dir / "clean" / f"{stem}.png", clean)
-            maps.write_png(split_dir / "medium" / f"{stem}.png", medium)
-            maps.write_png(split_dir / "alpha" / f"{stem}.png", out["alpha"])
-            maps.write_npy(split_dir / "depth" / f"{stem}.npy", out["depth"])
-            maps.write_npy(split_dir / "transmission" / f"{stem}.npy", out["transmission"])
+            for kind in ("rgb", "clean", "medium", "alpha"):
+                maps.write_png(split_dir / kind / f"{stem}.png", out[kind])
+            for kind in ("depth", "transmission"):
+                maps.write_npy(split_dir / kind / f"{stem}.npy", out[kind])
             clipped.append(maps.write_depth_png16(split_dir / "depth" / f"{stem}.png", out["depth"], scale)
                            ["clipped_fraction"])
             colour, _ = maps.colorize_depth(out["depth"], lo, hi)

@@ -65,23 +65,19 @@ def command(ctx: click.Context, images: Path, work: Path, colmap_model: Path | N
     from pipelines.common.stage import read_manifest
 
     name = run_name or model
-    opt = _Options()
-    opt.add("--colmap", colmap_model)
-    calibrate = [str(images), "-o", str(work), *opt.take(), "--seed", str(seed), *shlex.split(calibrate_args)]
+    calibrate = [str(images), "-o", str(work), *_given(("--colmap", colmap_model)), "--seed", str(seed),
+                 *shlex.split(calibrate_args)]
     seed_cmd = [str(work), *shlex.split(seed_args)]
-    for flag, value in (("--medium", medium_kind), ("--max-steps", max_steps), ("--max-minutes", max_minutes),
-                        ("--downscale", downscale)):
-        opt.add(flag, value)
-    train = [str(work), "--model", model, "--run", name, "--seed", str(seed), "--backend", backend, *opt.take(),
+    train = [str(work), "--model", model, "--run", name, "--seed", str(seed), "--backend", backend,
+             *_given(("--medium", medium_kind), ("--max-steps", max_steps), ("--max-minutes", max_minutes),
+                     ("--downscale", downscale)),
              *shlex.split(train_args)]
     previous = read_manifest(work / "train" / name) or {}
     if previous.get("status") in ("running", "interrupted") and "--force" not in train:
         train.append("--resume")
-    opt.add("--frames", frames)
-    render = [str(work), "--run", name, "--path", camera_path, "--backend", backend, *opt.take(),
+    render = [str(work), "--run", name, "--path", camera_path, "--backend", backend, *_given(("--frames", frames)),
               *shlex.split(render_args)]
-    opt.add("--gt", gt_dir)
-    evaluate = [str(work), "--run", name, "--backend", backend, *opt.take(), *shlex.split(eval_args)]
+    evaluate = [str(work), "--run", name, "--backend", backend, *_given(("--gt", gt_dir)), *shlex.split(eval_args)]
 
     stages = [("calibrate", calibrate, work / "calibrate"), ("seed", seed_cmd, work / "seed"),
               ("train", train, work / "train" / name), ("render", render, work / "render" / name),
@@ -98,19 +94,9 @@ def command(ctx: click.Context, images: Path, work: Path, colmap_model: Path | N
     _summary(console, done, work / "eval" / name)
 
 
-class _Options:
-    """Collects optional flags given on the command line (left out when not given)."""
-
-    def __init__(self):
-        self.args: list[str] = []
-
-    def add(self, flag: str, value) -> None:
-        if value is not None:
-            self.args += [flag, str(value)]
-
-    def take(self) -> list[str]:
-        args, self.args = self.args, []
-        return args
+def _given(*pairs: tuple[str, object]) -> list[str]:
+    """``FLAG VALUE`` for each (flag, value) whose value was given (not None)."""
+    return [part for flag, value in pairs if value is not None for part in (flag, str(value))]
 
 
 def _summary(console, done, eval_dir: Path) -> None:

@@ -139,8 +139,8 @@ def command(work: Path, model: str, run_name: str | None, max_steps: int | None,
     terms.update({k: False for k, off in (("haze_lines", no_hl), ("microflake", no_mf), ("frequency", no_fr)) if off})
     consistency = ConsistencyConfig(**terms) if model in CONSISTENCY_MODELS or terms else None
     run(TrainConfig(work=work, model=model, medium=medium, consistency=consistency, patience=patience,
-                    val_views=val_views, val_every=val_every, run_name=run_name, max_steps=max_steps, max_minutes=max_minutes, seed=seed,
-                    backend=backend,
+                    val_views=val_views, val_every=val_every, run_name=run_name, max_steps=max_steps,
+                    max_minutes=max_minutes, seed=seed, backend=backend,
                     downscale=downscale, checkpoint_every=checkpoint_every, eval_every=eval_every,
                     log_every=log_every, sh_degree_interval=sh_degree_interval, densify=strategy,
                     learn_background=learn_background, num_threads=num_threads, resume=resume, force=force))
