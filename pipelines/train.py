@@ -75,8 +75,9 @@ class Budget:
 
 
 # CUDA: the 3DGS schedule. CPU: a tenth of it, the density-control schedule compressed with it, and a cap on
-# the Gaussians (at 85k the 2-core rate falls under 10 it/s). Measured on sample_data/fog (200×150, 24
-# training views; README "Defaults"): 3000 steps train 3dgs in about 4 min and hybrid in about 6 on 2 cores.
+# the Gaussians (at 85k the 2-core rate falls under 10 it/s). Measured on a synth fog scene that is not a
+# sample (200×150, 30 views, density 0.15, seed 3; README "How long it runs"), 2 cores: 3dgs 8.1 min (40k
+# Gaussians, test PSNR 33.9 dB), hybrid 11.0 min (33k, 34.2 dB).
 BUDGETS = {"cuda": Budget(max_steps=30_000, max_gaussians=0), "cpu": Budget(max_steps=3_000, max_gaussians=50_000)}
 
 
@@ -387,6 +388,11 @@ def _run(cfg: TrainConfig) -> Path:
     final_eval: dict[str, float] = {}
     stopped_by = "max_steps"
     warm_t = None
+    # the clock for the expected time starts after the first step (which also builds kernels) and again
+    # when density control ends, from where the number of Gaussians, and so the rate, stays put
+    clock_from = {start_step + 1}
+    if cfg.densify.enabled and start_step + 1 < cfg.densify.refine_stop < cfg.max_steps:
+        clock_from.add(cfg.densify.refine_stop)
     with open(run_dir / METRICS, "a", encoding="utf-8") as metrics_file, _SigintFlag() as sigint, \
             progress() as bar:
         task = bar.add_task(f"train {cfg.run_name}", total=cfg.max_steps, completed=start_step, stats="")
@@ -408,10 +414,11 @@ def _run(cfg: TrainConfig) -> Path:
             if (cfg.max_minutes is not None and stopped_at is None and step < cfg.max_steps
                     and session.trained_s >= 60 * cfg.max_minutes):
                 stopped_at, stopped_by = step, "max_minutes"
-            if step == start_step + 1:
-                warm_t = time.perf_counter()  # the first step also builds the kernels: leave it out
-            elif step == start_step + 1 + FORECAST_STEPS and cfg.max_steps - step >= FORECAST_MIN_LEFT:
-                _forecast(cfg, step, FORECAST_STEPS / max(time.perf_counter() - warm_t, 1e-9))
+            if step in clock_from:
+                warm_t = time.perf_counter()
+            elif step - FORECAST_STEPS in clock_from and cfg.max_steps - step >= FORECAST_MIN_LEFT:
+                _forecast(cfg, step, FORECAST_STEPS / max(time.perf_counter() - warm_t, 1e-9),
+                          session.model.num_gaussians)
             last = step == cfg.max_steps or stopped_at is not None
             evaluate_now = cfg.eval_every and step % cfg.eval_every == 0 and not last
             if step % cfg.log_every == 0 or evaluate_now or validate_now or last:
@@ -472,14 +479,16 @@ FORECAST_STEPS = 10  # steps timed (after the first) for the expected training t
 FORECAST_MIN_LEFT = 100  # ... printed when at least this many steps are left
 
 
-def _forecast(cfg: TrainConfig, step: int, rate: float) -> None:
-    """One line with the expected training time at the rate of the first steps."""
+def _forecast(cfg: TrainConfig, step: int, rate: float, gaussians: int) -> None:
+    """One line with the expected training time at the rate of the last few steps."""
     remaining = cfg.max_steps - step
     minutes = remaining / rate / 60
-    text = f"train: {rate:.1f} it/s over the first steps: about {minutes:.1f} min for the {remaining} steps left"
+    text = f"train: {rate:.1f} it/s with {gaussians} Gaussians: about {minutes:.1f} min for the {remaining} steps left"
     if cfg.densify.enabled and step < cfg.densify.refine_stop:
-        cap = f", at most {cfg.densify.max_gaussians} Gaussians" if cfg.densify.max_gaussians else ""
-        text += f" (more as density control adds Gaussians until step {cfg.densify.refine_stop}{cap})"
+        cap = f", at most {cfg.densify.max_gaussians}" if cfg.densify.max_gaussians else ""
+        text = (f"train: {rate:.1f} it/s with {gaussians} Gaussians: at least {minutes:.1f} min for the {remaining} "
+                f"steps left, more as density control adds Gaussians until step {cfg.densify.refine_stop}{cap} "
+                "(a second estimate follows then)")
     if cfg.max_minutes is not None:
         text += f"; stops after {cfg.max_minutes:g} min of training"
     info(text)
