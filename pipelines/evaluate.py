@@ -96,7 +96,7 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
     from .metrics.lpips import MIN_SIDE as LPIPS_MIN_SIDE  # AlexNet's pooling leaves nothing of less
     from .model.registry import camera_from_view
 
-    device = next(iter(model.gaussians.values())).device
+    device = model.device
     test = list(dataset.split("test") if test_indices is None else test_indices)
     tracks = [t for t in dataset.tracks if len(t.view_indices) >= min_views]
     width = max((len(t.view_indices) for t in tracks), default=0)
@@ -110,11 +110,17 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
             by_view.setdefault(int(v), []).append((a, k))
 
     per_view, images = [], {}
+    # A model that renders single pixels (a NeRF, where a whole image costs seconds) renders only the
+    # anchors' pixels of the views that are not test views; they are the same numbers as in its image.
+    by_pixel = getattr(model, "render_pixels", None)
     for i in sorted(set(test) | set(by_view)):
         view = dataset.views[i]
-        render = model.render(camera_from_view(view, device), sh_degree=sh_degree, backend=backend, components=True)
-        rgb, clean = render.rgb.clamp(0, 1).float().cpu(), render.clean.clamp(0, 1).float().cpu()
-        depth = render.depth[..., 0].float().cpu()
+        camera = camera_from_view(view, device)
+        whole = i in test or by_pixel is None
+        if whole:
+            render = model.render(camera, sh_degree=sh_degree, backend=backend, components=True)
+            rgb, clean = render.rgb.clamp(0, 1).float().cpu(), render.clean.clamp(0, 1).float().cpu()
+            depth = render.depth[..., 0].float().cpu()
         if i in test:
             photo = torch.from_numpy(np.ascontiguousarray(dataset.images[i])).float()
             row = {"name": view.name, "psnr": psnr_capped(rgb, photo),
@@ -138,10 +144,14 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
             pixels = torch.tensor(np.array([tracks[a].pixels[k] for a, k in slots]), dtype=torch.float64)
             col = pixels[:, 0].floor().long().clamp(0, int(view.width) - 1)
             row_px = pixels[:, 1].floor().long().clamp(0, int(view.height) - 1)
-            z = depth.double()[row_px, col]
+            if whole:
+                z, clean_px = depth.double()[row_px, col], clean.double()[row_px, col]
+            else:
+                clean_px, z = by_pixel(camera, torch.stack([col, row_px], dim=-1).to(device))
+                clean_px, z = clean_px.clamp(0, 1).double().cpu(), z.double().cpu()
             rows = torch.tensor([a for a, _ in slots])
             cols = torch.tensor([k for _, k in slots])
-            clean_at[rows, cols] = clean.double()[row_px, col]
+            clean_at[rows, cols] = clean_px
             points[rows, cols] = backproject(z, pixels, torch.tensor(np.asarray(view.K)),
                                              torch.tensor(np.asarray(view.cam_from_world)))
             observed[rows, cols] = True

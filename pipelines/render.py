@@ -11,7 +11,7 @@ Writes ``WORK/render/<run>/``::
     <split>/transmission/<name>.npy  float32 [H, W, 3] transmission of the direct signal (1 in clear air)
     <split>/alpha/<name>.png         accumulated opacity of the Gaussians
     video.mp4                        rgb | clean side by side along ``--path`` (orbit or interp)
-    point_cloud.ply                  the Gaussians, standard 3DGS layout
+    point_cloud.ply                  the Gaussians, standard 3DGS layout (models with Gaussians)
     medium.npz                       the medium on a regular grid over its box, and its lights
     manifest.json
 
@@ -132,9 +132,10 @@ def _render_all(cfg: RenderConfig, run_dir: Path, device: torch.device, ctx: Sta
                               "render_fps": round(video_fps, 3) if video_fps else None}
 
     ply = model.to_ply()
-    write_gaussian_ply(ctx.staging / "point_cloud.ply", ply)
-    ctx.outputs["point_cloud"] = "point_cloud.ply"
-    ctx.extra["gaussians"] = len(ply)
+    if ply is not None:  # a NeRF has none
+        write_gaussian_ply(ctx.staging / "point_cloud.ply", ply)
+        ctx.outputs["point_cloud"] = "point_cloud.ply"
+        ctx.extra["gaussians"] = len(ply)
     grid = model.medium_grid(cfg.medium_resolution)
     if grid is not None:
         _write_npz(ctx.staging / "medium.npz", grid)
@@ -145,8 +146,8 @@ def _render_all(cfg: RenderConfig, run_dir: Path, device: torch.device, ctx: Sta
     if "video" in ctx.extra:
         info(f"render: video of {ctx.extra['video']['frames']} frames ({cfg.path}) at "
              f"{ctx.extra['video']['render_fps'] or 0:.1f} FPS")
-    info(f"render: images in {cfg.split}/{{rgb,clean,medium,depth,depth_color,transmission,alpha}}/, "
-         f"point_cloud.ply{', medium.npz' if grid is not None else ''}"
+    info(f"render: images in {cfg.split}/{{rgb,clean,medium,depth,depth_color,transmission,alpha}}/"
+         f"{', point_cloud.ply' if ply is not None else ''}{', medium.npz' if grid is not None else ''}"
          f"{', video.mp4' if 'video' in ctx.outputs else ''} → {Path(cfg.work) / 'render' / cfg.run_name}")
 
 

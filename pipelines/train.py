@@ -53,10 +53,12 @@ from .common.stage import MANIFEST, hash_inputs, read_manifest, require_done
 from .common.stage import comparable_config as stage_comparable_config
 from .model.hybrid import MediumConfig
 from .model.full import ConsistencyConfig
+from .model.nerf import NerfConfig, nerf_defaults
 from .model.registry import (
-    CONSISTENCY_MODELS, MEDIUM_MODELS, MODELS, GaussianLearningRates, camera_from_view, scene_extent,
+    CONSISTENCY_MODELS, MEDIUM_MODELS, MODELS, RAY_MODELS, GaussianLearningRates, camera_from_view, scene_extent,
 )
 from .model.strategy import DensifyConfig, DensityStrategy
+from .scene.rays import RaySampler
 
 METRICS = "metrics.jsonl"
 POINT_CLOUD = "point_cloud.ply"
@@ -113,6 +115,7 @@ class TrainConfig:
     learn_background: bool = True
     medium: MediumConfig | None = None  # the medium branch of hybrid models (None: the defaults for them)
     consistency: ConsistencyConfig | None = None  # the terms of `full` (None: the defaults for it)
+    nerf: NerfConfig | None = None  # the options of `nerf` (None: its defaults for the training device)
     # Early stopping: stop when the validation loss (photometric, over ``val_views`` training views held
     # out of training) has not improved for ``patience`` checks in a row, counted once density control is
     # over. None: 5 for runs of at least 5000 steps, off (0) for shorter ones.
@@ -159,13 +162,17 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
     medium = _model_options(cfg.model, cfg.medium, MEDIUM_MODELS, MediumConfig, "has no medium; the medium options")
     consistency = _model_options(cfg.model, cfg.consistency, CONSISTENCY_MODELS, ConsistencyConfig,
                                  "has no consistency terms; --no-hl/--no-mf/--no-fr and the λs")
+    nerf = _model_options(cfg.model, cfg.nerf, RAY_MODELS, lambda: nerf_defaults(training_device(cfg.backend).type),
+                          "is not a NeRF; --ray-batch and the --nerf-* options")
+    if cfg.model in RAY_MODELS and densify.enabled:  # no Gaussians: nothing to densify (recorded as off)
+        densify = replace(densify, enabled=False)
     patience = cfg.patience if cfg.patience is not None else (5 if cfg.max_steps >= EARLY_STOP_MIN_STEPS else 0)
     if patience < 0:
         raise UserError(f"--patience must be ≥ 0, got {patience}")
     if patience and (cfg.val_views < 1 or cfg.val_every < 1):
         raise UserError(f"early stopping needs --val-views ≥ 1 and --val-every ≥ 1, got {cfg.val_views} and "
                         f"{cfg.val_every}")
-    return replace(cfg, run_name=run_name, densify=densify, medium=medium, consistency=consistency,
+    return replace(cfg, run_name=run_name, densify=densify, medium=medium, consistency=consistency, nerf=nerf,
                    patience=patience, background=tuple(float(c) for c in cfg.background))
 
 
@@ -270,7 +277,7 @@ class _Session:
     optimizer: torch.optim.Optimizer
     scheduler: ExponentialDecay
     strategy: DensityStrategy | None
-    sampler: ViewSampler
+    sampler: ViewSampler | RaySampler
     split_generator: torch.Generator
     # early stopping: best validation loss so far, its step, checks since it last improved
     early: dict[str, Any] = field(default_factory=lambda: {"best": None, "best_step": 0, "bad": 0})
@@ -379,7 +386,7 @@ def _run(cfg: TrainConfig) -> Path:
         (run_dir / METRICS).unlink(missing_ok=True)
 
     val_text = f" / {len(val_idx)} validation (patience {cfg.patience})" if val_idx else ""
-    info(f"train: {cfg.model} on {device.type}, {model.num_gaussians} Gaussians, {len(train_idx)} train / "
+    info(f"train: {cfg.model} on {device.type}, {_size_text(model)}, {len(train_idx)} train / "
          f"{len(test_idx)} test{val_text} views ({dataset.views[0].width}×{dataset.views[0].height}), "
          f"steps {start_step + 1}..{cfg.max_steps}, seed {cfg.seed}")
     t0 = time.perf_counter()
@@ -418,7 +425,7 @@ def _run(cfg: TrainConfig) -> Path:
                 warm_t = time.perf_counter()
             elif step - FORECAST_STEPS in clock_from and cfg.max_steps - step >= FORECAST_MIN_LEFT:
                 _forecast(cfg, step, FORECAST_STEPS / max(time.perf_counter() - warm_t, 1e-9),
-                          session.model.num_gaussians)
+                          _size_text(session.model))
             last = step == cfg.max_steps or stopped_at is not None
             evaluate_now = cfg.eval_every and step % cfg.eval_every == 0 and not last
             if step % cfg.log_every == 0 or evaluate_now or validate_now or last:
@@ -452,14 +459,16 @@ def _run(cfg: TrainConfig) -> Path:
 
     from .io.ply import write_gaussian_ply
 
-    write_gaussian_ply(run_dir / POINT_CLOUD, session.model.to_ply())
+    ply = session.model.to_ply()
+    if ply is not None:
+        write_gaussian_ply(run_dir / POINT_CLOUD, ply)
     artifacts = session.model.artifacts()
     for file_name, content in artifacts.items():
         atomic.write_json(run_dir / file_name, content)
     record.update({
         "status": "done", "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "wall_s": round(time.perf_counter() - t0, 3),
-        "outputs": {"point_cloud": POINT_CLOUD, "metrics": METRICS, **{Path(n).stem: n for n in artifacts},
+        "outputs": {**({"point_cloud": POINT_CLOUD} if ply is not None else {}), "metrics": METRICS, **{Path(n).stem: n for n in artifacts},
                     "checkpoint": str(last_ckpt.relative_to(run_dir)) if last_ckpt else None},
         "result": {"steps": stopped_at or cfg.max_steps, "stopped_by": stopped_by,
                    "train_s": round(session.trained_s, 3), "num_gaussians": session.model.num_gaussians,
@@ -471,7 +480,7 @@ def _run(cfg: TrainConfig) -> Path:
             "best_step": session.early["best_step"], "validation_views": [dataset.names[i] for i in val_idx]}
     atomic.write_json(run_dir / MANIFEST, record)
     psnr_text = f", test PSNR {final_eval['test_psnr']:.2f} dB" if final_eval.get("test_psnr") is not None else ""
-    info(f"train: done, {session.model.num_gaussians} Gaussians{psnr_text} → {run_dir}")
+    info(f"train: done, {_size_text(session.model)}{psnr_text} → {run_dir}")
     return run_dir
 
 
@@ -479,14 +488,14 @@ FORECAST_STEPS = 10  # steps timed (after the first) for the expected training t
 FORECAST_MIN_LEFT = 100  # ... printed when at least this many steps are left
 
 
-def _forecast(cfg: TrainConfig, step: int, rate: float, gaussians: int) -> None:
+def _forecast(cfg: TrainConfig, step: int, rate: float, size: str) -> None:
     """One line with the expected training time at the rate of the last few steps."""
     remaining = cfg.max_steps - step
     minutes = remaining / rate / 60
-    text = f"train: {rate:.1f} it/s with {gaussians} Gaussians: about {minutes:.1f} min for the {remaining} steps left"
+    text = f"train: {rate:.1f} it/s with {size}: about {minutes:.1f} min for the {remaining} steps left"
     if cfg.densify.enabled and step < cfg.densify.refine_stop:
         cap = f", at most {cfg.densify.max_gaussians}" if cfg.densify.max_gaussians else ""
-        text = (f"train: {rate:.1f} it/s with {gaussians} Gaussians: at least {minutes:.1f} min for the {remaining} "
+        text = (f"train: {rate:.1f} it/s with {size}: at least {minutes:.1f} min for the {remaining} "
                 f"steps left, more as density control adds Gaussians until step {cfg.densify.refine_stop}{cap} "
                 "(a second estimate follows then)")
     if cfg.max_minutes is not None:
@@ -501,8 +510,12 @@ def _new_session(cfg: TrainConfig, model, dataset, train_idx: list[int]) -> _Ses
     if getattr(model, "gaussians", None) is not None and cfg.densify.enabled:
         strategy = DensityStrategy(cfg.densify, scene_extent(dataset), model.num_gaussians,
                                    device=model.gaussians["means"].device)
-    return _Session(model=model, optimizer=optimizer, scheduler=scheduler, strategy=strategy,
-                    sampler=ViewSampler(train_idx, cfg.seed),
+    if model.rays_per_step:
+        sizes = [(int(dataset.views[i].width), int(dataset.views[i].height)) for i in train_idx]
+        sampler = RaySampler(train_idx, sizes, model.rays_per_step, cfg.seed)
+    else:
+        sampler = ViewSampler(train_idx, cfg.seed)
+    return _Session(model=model, optimizer=optimizer, scheduler=scheduler, strategy=strategy, sampler=sampler,
                     split_generator=torch.Generator().manual_seed(cfg.seed + 1))
 
 
@@ -532,20 +545,29 @@ def _restore(session: _Session, cfg: TrainConfig, path: Path, config: dict[str, 
 def _train_step(cfg: TrainConfig, s: _Session, step: int, images, cameras) -> tuple[float, float, dict[str, float]]:
     """One optimiser update; returns (loss, train PSNR, the logged loss terms and render statistics)."""
     from .losses import photometric_loss
-    from .metrics import psnr
+    from .metrics import mse, psnr
 
     s.scheduler.set_step(step)
-    index = s.sampler.next()
-    camera, target = cameras[index], images[index]
-    render = s.model.render(camera, sh_degree=sh_degree_at(step, cfg.sh_degree_interval, cfg.max_sh_degree),
-                            backend=cfg.backend)
-    if s.strategy is not None:
-        s.strategy.step_pre_backward(render.means2d)
-    loss, _, _ = photometric_loss(render.rgb, target)
     extra: dict[str, float] = {}
-    if render.transmission is not None:
-        extra["mean_transmission"] = float(render.transmission.detach().mean())
-    terms = s.model.regularizers(render, index)
+    if s.model.rays_per_step:
+        # a batch of rays across the training views; the loss is NeRF's squared error (SSIM needs whole images)
+        view_ids, pixels = s.sampler.next()
+        target = _pixels_of(images, view_ids, pixels)
+        render = s.model.train_rays(view_ids, pixels)
+        loss = mse(render.rgb, target)
+        terms = {name: (1.0, mse(pred, target)) for name, pred in render.aux.items()}
+        camera = None
+    else:
+        index = s.sampler.next()
+        camera, target = cameras[index], images[index]
+        render = s.model.render(camera, sh_degree=sh_degree_at(step, cfg.sh_degree_interval, cfg.max_sh_degree),
+                                backend=cfg.backend)
+        if s.strategy is not None:
+            s.strategy.step_pre_backward(render.means2d)
+        loss, _, _ = photometric_loss(render.rgb, target)
+        if render.transmission is not None:
+            extra["mean_transmission"] = float(render.transmission.detach().mean())
+        terms = s.model.regularizers(render, index)
     if terms:
         extra["loss_photo"] = float(loss.detach())
     for name, (weight, value) in terms.items():
@@ -567,6 +589,16 @@ def _train_step(cfg: TrainConfig, s: _Session, step: int, images, cameras) -> tu
             raise UserError(f"density control pruned every Gaussian at step {step} ({done}); "
                             "raise --prune-opacity or use --no-densify")
     return loss_value, psnr(render.rgb.detach().clamp(0, 1), target), extra
+
+
+def _pixels_of(images: list[torch.Tensor], views: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
+    """The photos' colours [B, 3] at integer ``pixels`` [B, 2] (x, y) of ``views`` [B]."""
+    out = torch.empty(views.shape[0], 3, dtype=images[0].dtype, device=images[0].device)
+    for v in views.unique().tolist():
+        rows = (views == v).nonzero()[:, 0]
+        px = pixels[rows].to(images[v].device)
+        out[rows.to(out.device)] = images[v][px[:, 1], px[:, 0]]
+    return out
 
 
 @torch.no_grad()
@@ -674,6 +706,13 @@ def _truncate_metrics(path: Path, step: int) -> None:
     atomic.write_text(path, "".join(r + "\n" for r in rows))
 
 
+def _size_text(model) -> str:
+    """"N Gaussians", or the parameter count of a model without Gaussians."""
+    if getattr(model, "gaussians", None) is not None:
+        return f"{model.num_gaussians} Gaussians"
+    return f"{model.num_parameters} network parameters, {model.rays_per_step} rays per step"
+
+
 def _stats_text(row: dict[str, Any]) -> str:
     text = f"loss {row['loss']:.4f}  PSNR {row['train_psnr']:.2f}  N {row['num_gaussians']}"
     if row.get("test_psnr") is not None:
@@ -700,6 +739,8 @@ def config_from_record(record: dict[str, Any], work: Path) -> TrainConfig:
         kwargs["medium"] = MediumConfig(**kwargs["medium"])
     if kwargs.get("consistency") is not None:
         kwargs["consistency"] = ConsistencyConfig(**kwargs["consistency"])
+    if kwargs.get("nerf") is not None:
+        kwargs["nerf"] = NerfConfig(**kwargs["nerf"])
     if kwargs.get("background") is not None:
         kwargs["background"] = tuple(kwargs["background"])
     return TrainConfig(**kwargs)

@@ -237,7 +237,7 @@ class _Oracle:
     def __init__(self, dataset, gt: Path):
         from pipelines.metrics.groundtruth import read_gt_clean, read_gt_depth
 
-        self.gaussians = {"means": torch.zeros(1, 3)}
+        self.device = torch.device("cpu")
         self.by_pose = {}
         for i, view in enumerate(dataset.views):
             depth = read_gt_depth(gt, view.name)

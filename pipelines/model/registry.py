@@ -8,7 +8,7 @@ Gaussians expose them as ``gaussians`` (a ParameterDict the density strategy edi
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Protocol
 
 import numpy as np
@@ -25,8 +25,8 @@ class Render:
     rgb: Tensor  # [H, W, 3] what the camera sees (the image the photometric loss compares)
     alpha: Tensor  # [H, W, 1]
     depth: Tensor  # [H, W, 1]
-    means2d: Tensor  # [N, 2] projected centres; .grad holds dL/d(means2d) after backward
-    radii: Tensor  # [N] int32, 0 where culled
+    means2d: Tensor | None = None  # [N, 2] projected centres; .grad holds dL/d(means2d) after backward
+    radii: Tensor | None = None  # [N] int32, 0 where culled (both None for a model without Gaussians)
     # With ``components=True`` (SPEC §1): Ĵ, Î_surf, Î_vol and the transmission, each [H, W, 3].
     # Training renders of a medium model carry only the transmission, as its mean over RGB, [H, W, 1].
     clean: Tensor | None = None  # Ĵ = Σ T_i α_i c_i + T_N · (clean colour of what lies beyond: the sky)
@@ -38,9 +38,21 @@ class Render:
     medium_view: Any = None
 
 
+@dataclass(frozen=True)
+class RayRender:
+    """A batch of rays rendered by a model trained on rays (``rays_per_step``): each [B, C]."""
+
+    rgb: Tensor  # [B, 3]
+    depth: Tensor  # [B, 1]
+    alpha: Tensor  # [B, 1]
+    # other predictions of the same colours (NeRF's coarse network), each added to the loss with weight 1
+    aux: dict[str, Tensor] = field(default_factory=dict)
+
+
 class Model(Protocol):
     name: str
     gaussians: torch.nn.ParameterDict | None
+    device: torch.device  # where its parameters are (and its renders come out)
 
     def render(self, camera: Camera, *, sh_degree: int, backend: str, components: bool = False) -> Render: ...
     def param_groups(self) -> list[dict[str, Any]]: ...
@@ -55,7 +67,11 @@ class Model(Protocol):
     def medium_grid(self, resolution: int) -> dict[str, np.ndarray] | None: ...
     def state_dict(self) -> dict[str, Any]: ...
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
-    def to_ply(self) -> GaussianPly: ...
+    def to_ply(self) -> GaussianPly | None: ...  # None: the model has no Gaussians
+    # Models trained on rays (NeRF) set ``rays_per_step`` > 0 and render a batch of training pixels with
+    # ``train_rays(views [B], pixels [B, 2])`` -> RayRender; the others render one whole view per step.
+    # Optional, for models whose whole image is costly: ``render_pixels(camera, pixels [P, 2])`` -> (clean
+    # [P, 3], depth [P]) at integer pixels, the same values as in ``render`` (eval uses it for the anchors).
 
 
 @dataclass(frozen=True)
@@ -87,6 +103,7 @@ class GaussianSplatModel:
     learned by default so that sky and haze need no Gaussians."""
 
     name = "3dgs"
+    rays_per_step = 0  # trained on whole views (see Model)
 
     def __init__(self, params: dict[str, Tensor], extent: float, lrs: GaussianLearningRates,
                  background: tuple[float, float, float] = (0.0, 0.0, 0.0), learn_background: bool = False):
@@ -197,8 +214,17 @@ def _build_full(init: GaussianPly, dataset, cfg) -> Model:
     return build_full(init, dataset, cfg)
 
 
-MODELS: dict[str, Callable[..., Model]] = {"3dgs": build_3dgs, "hybrid": _build_hybrid, "full": _build_full}
+def _build_nerf(init: GaussianPly, dataset, cfg) -> Model:
+    from .nerf import build_nerf
+
+    return build_nerf(init, dataset, cfg)
+
+
+MODELS: dict[str, Callable[..., Model]] = {"nerf": _build_nerf, "3dgs": build_3dgs, "hybrid": _build_hybrid,
+                                           "full": _build_full}
 # models with a medium branch (they take --medium and the medium options)
 MEDIUM_MODELS = frozenset({"hybrid", "full"})
 # models with the consistency terms of SPEC §3 (they take --no-hl/--no-mf/--no-fr and the λs)
 CONSISTENCY_MODELS = frozenset({"full"})
+# models trained on ray batches (they take the NeRF options)
+RAY_MODELS = frozenset({"nerf"})

@@ -71,6 +71,13 @@ def _model_names() -> list[str]:
 @click.option("--hl-batch", type=int, default=None, help="Haze-line anchors of the rendered view per step [128].")
 @click.option("--mf-points", type=int, default=None, help="Medium points per step for L_MF [128].")
 @click.option("--fr-cutoff", type=float, default=None, help="L_FR's radial cutoff, cycles per pixel [0.05].")
+@click.option("--ray-batch", type=int, default=None,
+              help="nerf: rays per step [4096 on CUDA, 512 on the CPU].")
+@click.option("--nerf-samples", type=int, default=None, help="nerf: coarse samples per ray [64 on CUDA, 32 on the CPU].")
+@click.option("--nerf-fine-samples", type=int, default=None,
+              help="nerf: importance samples per ray, 0 for no fine network [128 on CUDA, 32 on the CPU].")
+@click.option("--nerf-width", type=int, default=None, help="nerf: MLP width [256 on CUDA, 64 on the CPU].")
+@click.option("--nerf-depth", type=int, default=None, help="nerf: MLP layers [8 on CUDA, 4 on the CPU].")
 @click.option("--patience", type=int, default=None,
               help="Early stopping: validation checks without improvement before stopping, counted after "
                    "density control; 0 turns it off [5 for runs of 5000+ steps, else 0].")
@@ -86,8 +93,9 @@ def command(work: Path, model: str, run_name: str | None, max_steps: int | None,
             densify: bool, refine_start, refine_stop, refine_every, reset_every, grad_threshold, prune_opacity,
             max_gaussians, learn_background: bool, medium_kind, medium_grid, medium_samples, medium_eval,
             medium_far, medium_lr, medium_tv, medium_init, medium_precision, no_hl: bool, no_mf: bool,
-            no_fr: bool, lambda_hl, lambda_mf, lambda_fr, hl_batch, mf_points, fr_cutoff, patience,
-            val_views: int, val_every: int, resume: bool, num_threads, force: bool) -> None:
+            no_fr: bool, lambda_hl, lambda_mf, lambda_fr, hl_batch, mf_points, fr_cutoff, ray_batch, nerf_samples,
+            nerf_fine_samples, nerf_width, nerf_depth, patience, val_views: int, val_every: int, resume: bool,
+            num_threads, force: bool) -> None:
     """Train a model on WORK (needs finished `calibrate` and `seed`); outputs in WORK/train/NAME/.
 
     Without --max-steps a run takes the device's budget: the 3DGS schedule (30k steps) on CUDA, 3000 steps
@@ -103,16 +111,34 @@ def command(work: Path, model: str, run_name: str | None, max_steps: int | None,
       scatter-recon train work/ --model hybrid --medium water --run water-hybrid
       scatter-recon train work/ --model full --medium fog --max-steps 7000
       scatter-recon train work/ --model full --no-mf --run full-no-mf
+      scatter-recon train work/ --model nerf --max-steps 3000 --ray-batch 1024
       scatter-recon train work/ --run quick --max-steps 2000 --eval-every 500 --downscale 2
       scatter-recon train work/ --run quick --max-steps 2000 --eval-every 500 --downscale 2 --resume
     """
+    options = dict(locals())  # the parameters above, by name
+    from pipelines.train import run
+
+    run(config_from_options(**options))
+
+
+def config_from_options(*, work: Path, model: str, run_name, max_steps, max_minutes, seed, backend, downscale,
+                        checkpoint_every, eval_every, log_every, sh_degree_interval, densify, refine_start,
+                        refine_stop, refine_every, reset_every, grad_threshold, prune_opacity, max_gaussians,
+                        learn_background, medium_kind, medium_grid, medium_samples, medium_eval, medium_far,
+                        medium_lr, medium_tv, medium_init, medium_precision, no_hl, no_mf, no_fr, lambda_hl,
+                        lambda_mf, lambda_fr, hl_batch, mf_points, fr_cutoff, ray_batch, nerf_samples,
+                        nerf_fine_samples, nerf_width, nerf_depth, patience, val_views, val_every, resume,
+                        num_threads, force):
+    """The TrainConfig of train's options (its parameters are the command's, by name), for the command and
+    for commands that pass train options on (``bench --train-args``)."""
     from dataclasses import replace
 
     from pipelines.common.errors import UserError
     from pipelines.model.hybrid import MediumConfig
     from pipelines.model.full import ConsistencyConfig
-    from pipelines.model.registry import CONSISTENCY_MODELS, MEDIUM_MODELS
-    from pipelines.train import TrainConfig, default_budget, default_densify, run
+    from pipelines.model.nerf import nerf_defaults
+    from pipelines.model.registry import CONSISTENCY_MODELS, MEDIUM_MODELS, RAY_MODELS
+    from pipelines.train import TrainConfig, default_budget, default_densify, training_device
 
     budget = default_budget(backend)
     max_steps = budget.max_steps if max_steps is None else max_steps
@@ -138,9 +164,17 @@ def command(work: Path, model: str, run_name: str | None, max_steps: int | None,
     terms = {k: v for k, v in term_opts.items() if v is not None}
     terms.update({k: False for k, off in (("haze_lines", no_hl), ("microflake", no_mf), ("frequency", no_fr)) if off})
     consistency = ConsistencyConfig(**terms) if model in CONSISTENCY_MODELS or terms else None
-    run(TrainConfig(work=work, model=model, medium=medium, consistency=consistency, patience=patience,
+    nerf_opts = {"ray_batch": ray_batch, "samples": nerf_samples, "fine_samples": nerf_fine_samples,
+                 "width": nerf_width, "depth": nerf_depth}
+    given = {k: v for k, v in nerf_opts.items() if v is not None}
+    nerf = None
+    if given and model not in RAY_MODELS:
+        raise UserError(f"--model {model} is not a NeRF; --ray-batch and the --nerf-* options apply to nerf")
+    if given:
+        nerf = replace(nerf_defaults(training_device(backend).type), **given)
+    return TrainConfig(work=work, model=model, medium=medium, consistency=consistency, nerf=nerf, patience=patience,
                     val_views=val_views, val_every=val_every, run_name=run_name, max_steps=max_steps,
                     max_minutes=max_minutes, seed=seed, backend=backend,
                     downscale=downscale, checkpoint_every=checkpoint_every, eval_every=eval_every,
                     log_every=log_every, sh_degree_interval=sh_degree_interval, densify=strategy,
-                    learn_background=learn_background, num_threads=num_threads, resume=resume, force=force))
+                    learn_background=learn_background, num_threads=num_threads, resume=resume, force=force)

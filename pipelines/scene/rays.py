@@ -1,0 +1,60 @@
+"""Camera rays of pixels, and random ray batches over a set of views (for models trained on rays).
+
+A ray is o + t·d with d = R⁻¹ K⁻¹ [u, v, 1]ᵀ *not* normalised: its camera-space z component is 1, so the
+ray parameter t is the z-depth, the same depth the rasterizer reports. Pixel (u, v) is sampled at its
+centre (u + 0.5, v + 0.5), the rasterizer's convention (`pipelines.raster.camera`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor
+
+
+def pixel_rays(viewmat: Tensor, K: Tensor, pixels: Tensor) -> tuple[Tensor, Tensor]:
+    """Origins and directions [P, 3] of ``pixels`` [P, 2] (x, y in pixel units, centres at +0.5) for one
+    camera (``viewmat`` [4, 4] world-to-camera, ``K`` [3, 3]); directions have camera z = 1."""
+    rot, t = viewmat[:3, :3], viewmat[:3, 3]
+    x = (pixels[:, 0] - K[0, 2]) / K[0, 0]
+    y = (pixels[:, 1] - K[1, 2]) / K[1, 1]
+    cam_dirs = torch.stack([x, y, torch.ones_like(x)], dim=-1)
+    dirs = cam_dirs @ rot  # rows: Rᵀ d_cam
+    origin = -(rot.T @ t)
+    return origin.expand_as(dirs), dirs
+
+
+def image_pixels(width: int, height: int, device: torch.device | str = "cpu") -> Tensor:
+    """Every pixel centre of a width × height image, row-major, [H·W, 2] (x, y)."""
+    ys, xs = torch.meshgrid(torch.arange(height, device=device), torch.arange(width, device=device), indexing="ij")
+    return torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=-1).float() + 0.5
+
+
+class RaySampler:
+    """``batch`` pixels drawn uniformly, with replacement, from all pixels of the given views (NeRF batches
+    rays across the training images). Its generator is saved in checkpoints, so a resumed run draws the
+    same batches as the run that was never stopped."""
+
+    def __init__(self, views: list[int], sizes: list[tuple[int, int]], batch: int, seed: int):
+        self.views = torch.tensor(views, dtype=torch.int64)
+        counts = torch.tensor([w * h for w, h in sizes], dtype=torch.int64)
+        self.widths = torch.tensor([w for w, _ in sizes], dtype=torch.int64)
+        self.offsets = torch.cumsum(counts, 0) - counts
+        self.total = int(counts.sum())
+        self.batch = int(batch)
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def next(self) -> tuple[Tensor, Tensor]:
+        """(view index [B] into the dataset, integer pixel (x, y) [B, 2]), sorted by view."""
+        flat = torch.randint(0, self.total, (self.batch,), generator=self.generator).sort().values
+        slot = torch.searchsorted(self.offsets, flat, right=True) - 1
+        local = flat - self.offsets[slot]
+        width = self.widths[slot]
+        return self.views[slot], torch.stack([local % width, local // width], dim=-1)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.generator.set_state(state["generator"])
