@@ -2,6 +2,8 @@
 
     .venv/bin/python benchmarks/bench_quality.py [--scenes fog,underwater] [--models 3dgs,hybrid,full]
                                                  [--steps 2000] [--threads 2]
+    .venv/bin/python benchmarks/bench_quality.py --bench [--work DIR] [--scenes fog,underwater]
+                                                 [--models KEY,...] [--steps N] [--threads 2] [--backend auto]
 
 Each scene is imported with its true poses (calibrate --colmap, seed) into a temporary workspace; the
 models train for --steps with the same seed; each is scored on the test views against the scene's ground
@@ -14,6 +16,11 @@ line per model and scene, then summary lines per scene:
   PSNR no more than 0.5 dB below 3dgs's;
 - ``consistency_summary`` (full against the hybrid reference, issue #8): colour and depth variance at least
   10 % lower, ΔPSNR no worse, test PSNR and clean PSNR no more than 0.1 dB lower.
+
+``--bench`` runs the `bench` stage (`pipelines.bench.run`, what `scatter-recon bench` runs) on each scene
+instead, into ``--work``/<scene> (default: a temporary folder, removed at the end): every bench model of
+``--models`` (default: all seven the build can train) for ``--steps`` (default: train's budget for the
+device), the paper's tables printed and written there, then one JSON line per scene with the wall time.
 """
 
 from __future__ import annotations
@@ -85,11 +92,35 @@ def consistency_bars(hyb: dict, full: dict) -> dict:
     }
 
 
+def bench_tables(args) -> None:
+    """--bench: pipelines.bench.run on each sample scene, one JSON line per scene."""
+    from pipelines.bench import BenchConfig, run
+
+    models = tuple(args.models.split(",")) if args.models else None
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(args.work) if args.work else Path(tmp)
+        for name in args.scenes.split(","):
+            out = root / name
+            t0 = time.perf_counter()
+            run(BenchConfig(scene=REPO / "sample_data" / name, work=out, models=models, steps=args.steps,
+                            seed=args.seed, medium=MEDIUM[name], backend=args.backend, num_threads=args.threads))
+            wall = time.perf_counter() - t0
+            tables = json.loads((out / "tables.json").read_text(encoding="utf-8"))
+            ran = sum(status == "ran" for r in tables["runs"].values() for status in r["stages"].values())
+            print(json.dumps({"bench": "bench_tables", "scene": name, "medium": MEDIUM[name],
+                              "models": tables["models"], "steps": tables["steps"], "seed": args.seed,
+                              "device": tables["device"], "threads": args.threads, "wall_s": round(wall, 1),
+                              "stages_ran": ran, "out": str(out) if args.work else None}), flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", default="fog,underwater")
-    parser.add_argument("--models", default="3dgs,hybrid,full")
-    parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--models", default=None, help="[3dgs,hybrid,full; with --bench: every bench model]")
+    parser.add_argument("--steps", type=int, default=None, help="[2000; with --bench: train's default budget]")
+    parser.add_argument("--bench", action="store_true", help="run the bench stage and print the paper's tables")
+    parser.add_argument("--work", default=None, help="--bench: workspace root (default: a temporary folder)")
+    parser.add_argument("--backend", default="auto", help="--bench: rasterizer (the quality mode uses cpu)")
     parser.add_argument("--lambda-hl", type=float, default=1.0, help="full's weights (SPEC §3 defaults)")
     parser.add_argument("--lambda-mf", type=float, default=0.5)
     parser.add_argument("--lambda-fr", type=float, default=0.1)
@@ -97,6 +128,11 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.bench:
+        bench_tables(args)
+        return
+    args.models = args.models if args.models is not None else "3dgs,hybrid,full"
+    args.steps = args.steps if args.steps is not None else 2000
     from pipelines.model.full import ConsistencyConfig
 
     consistency = ConsistencyConfig(lambda_hl=args.lambda_hl, lambda_mf=args.lambda_mf, lambda_fr=args.lambda_fr)

@@ -10,7 +10,7 @@ import click
 from pipelines import __version__
 
 # Each name is a module in scattercli.commands exposing a click command called ``command``.
-COMMANDS = ("run", "calibrate", "seed", "train", "render", "eval", "synth", "dehaze")
+COMMANDS = ("run", "calibrate", "seed", "train", "render", "eval", "bench", "synth", "dehaze")
 
 
 class ScatterGroup(click.Group):
@@ -66,9 +66,10 @@ def cli(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
       run        all of the stages below in one go, resuming where it stopped
       calibrate  camera poses from photos (pycolmap) or an existing COLMAP model
       seed       cleaned SfM point cloud and initial Gaussians (open3d)
-      train      3dgs, hybrid (Gaussians + medium) or full (+ the consistency terms)
+      train      nerf, 3dgs, hybrid (Gaussians + medium) or full (+ the consistency terms)
       render     images with and without the medium, depth, video, PLY, medium grid
       eval       PSNR/SSIM/LPIPS, ΔPSNR, colour and depth variance, report.html
+      bench      every model of the paper's tables on one scene, and the tables
     Tools: synth (synthetic foggy/underwater scenes with ground truth), dehaze (single-image haze-lines).
 
     \b
