@@ -107,7 +107,7 @@ def _default_verbosity():
 
 # The longest files first: with `--dist loadfile` each file runs on one worker, so a long file that is
 # handed out last would leave the other worker idle at the end.
-_LONGEST_FIRST = ("test_quality.py", "test_calibrate.py", "test_train.py", "test_dehaze.py")
+_LONGEST_FIRST = ("test_quality.py", "test_calibrate.py", "test_train.py", "test_nerf.py", "test_dehaze.py")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -343,6 +343,23 @@ def _e(text: Any) -> str:
     return html.escape(str(text), quote=True)
 
 
+def html_document(title: str, style: str, body: str) -> str:
+    """A whole offline page: UTF-8, the viewport set, ``style`` inline, nothing loaded from elsewhere."""
+    return f"""<!DOCTYPE html>
+<html lang="en">
+<head>
+<meta charset="utf-8">
+<meta name="viewport" content="width=device-width, initial-scale=1">
+<title>{_e(title)}</title>
+<style>{style}</style>
+</head>
+<body>
+{body}
+</body>
+</html>
+"""
+
+
 def _src(path: str | os.PathLike, out_dir: Path) -> str:
     """A relative URL for a file given relative to ``out_dir`` (an absolute one is made relative)."""
     path = Path(path)
@@ -463,16 +480,7 @@ def write_report(out_dir: Path, *, title: str, metrics: Mapping[str, Any],
     nav = "".join(f'<a href="#{anchor}">{text}</a>' for anchor, text in (
         ("metrics", "Metrics"), ("per-view", "Per view"), ("consistency", "Consistency"),
         ("training", "Training"), ("views", "Test views")))
-    page = f"""<!DOCTYPE html>
-<html lang="en">
-<head>
-<meta charset="utf-8">
-<meta name="viewport" content="width=device-width, initial-scale=1">
-<title>{_e(title)}</title>
-<style>{_STYLE}</style>
-</head>
-<body>
-<header>
+    body = f"""<header>
 <h1>{_e(title)}</h1>
 <nav>{nav}</nav>
 </header>
@@ -499,11 +507,8 @@ def write_report(out_dir: Path, *, title: str, metrics: Mapping[str, Any],
 <h2>Test views</h2>
 {_grids_table(grids, out_dir)}
 </section>
-</main>
-</body>
-</html>
-"""
-    return write_text(out_dir / "report.html", page)
+</main>"""
+    return write_text(out_dir / "report.html", html_document(title, _STYLE, body))
 
 
 # ---------------------------------------------------------------------------------------------------

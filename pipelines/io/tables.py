@@ -21,7 +21,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from .report import DASH, format_value
+from .report import DASH, format_value, html_document
 
 FORMAT_VERSION = 1
 
@@ -247,20 +247,8 @@ def html_page(doc: Mapping[str, Any], links: Mapping[str, str], files: Sequence[
                         + f"\n</tbody>\n</table>\n{empty}{note}\n</section>")
     file_links = " · ".join(f'<a href="{_e(f)}">{_e(f)}</a>' for f in files)
     title = f"scatter-recon bench: {doc.get('scene_name') or doc.get('scene') or ''}".strip()
-    return f"""<!DOCTYPE html>
-<html lang="en">
-<head>
-<meta charset="utf-8">
-<meta name="viewport" content="width=device-width, initial-scale=1">
-<title>{_e(title)}</title>
-<style>{_STYLE}</style>
-</head>
-<body>
-<h1>{_e(title)}</h1>
+    return html_document(title, _STYLE, f"""<h1>{_e(title)}</h1>
 <ul class="info">{info_items}</ul>
 <p class="note">↑ higher is better, ↓ lower is better; — not available. Each model's name links to its
 evaluation report. {file_links}</p>
-{chr(10).join(sections)}
-</body>
-</html>
-"""
+{chr(10).join(sections)}""")

@@ -34,7 +34,7 @@ from torch import Tensor, nn
 from ..io.ply import GaussianPly
 from ..raster import Camera
 from ..scene.rays import image_pixels, pixel_rays
-from .registry import Render, RayRender, camera_from_view
+from .registry import ModelHooks, RayRender, Render, camera_from_view
 
 _EPS_WEIGHT = 1e-5  # Σ w below this: the ray hit nothing (depth 0), as the rasterizer's alpha threshold
 
@@ -159,7 +159,7 @@ def composite(t: Tensor, far: Tensor, sigma: Tensor, rgb: Tensor, dir_norm: Tens
     return weights, (weights[..., None] * rgb).sum(dim=1)
 
 
-class NerfModel:
+class NerfModel(ModelHooks):
     """Coarse and fine radiance MLPs with a learned background colour; no Gaussians, no medium."""
 
     name = "nerf"
@@ -214,18 +214,6 @@ class NerfModel:
         if self.learn_background:
             groups.append({"name": "background", "params": [self.background], "lr": 1e-2})
         return groups
-
-    def regularizers(self, render, view) -> dict[str, tuple[float, Tensor]]:
-        return {}
-
-    def log_values(self) -> dict[str, Any]:
-        return {}
-
-    def artifacts(self) -> dict[str, dict[str, Any]]:
-        return {}
-
-    def medium_grid(self, resolution: int) -> dict[str, np.ndarray] | None:
-        return None
 
     def to_ply(self) -> GaussianPly | None:
         return None  # a NeRF has no Gaussians to write

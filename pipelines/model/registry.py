@@ -98,7 +98,27 @@ def camera_from_view(view, device: torch.device | str = "cpu") -> Camera:
     )
 
 
-class GaussianSplatModel:
+class ModelHooks:
+    """The interface's optional hooks as no-ops, for models that have no such thing (no extra terms, no
+    logged values or files, no medium)."""
+
+    def attach(self, dataset, train_views: list[int]) -> None:
+        pass
+
+    def regularizers(self, render, view: int) -> dict[str, tuple[float, Tensor]]:
+        return {}
+
+    def log_values(self) -> dict[str, Any]:
+        return {}
+
+    def artifacts(self) -> dict[str, dict[str, Any]]:
+        return {}
+
+    def medium_grid(self, resolution: int) -> dict[str, np.ndarray] | None:
+        return None
+
+
+class GaussianSplatModel(ModelHooks):
     """Plain 3D Gaussian splatting in clear air: τ = 1, A = 0, plus a background colour (SPEC §4),
     learned by default so that sky and haze need no Gaussians."""
 
@@ -147,21 +167,6 @@ class GaussianSplatModel:
             render = replace(render, clean=out.colors, surface=out.colors, medium=torch.zeros_like(out.colors),
                              transmission=torch.ones_like(out.colors))
         return render
-
-    def attach(self, dataset, train_views: list[int]) -> None:
-        pass
-
-    def regularizers(self, render: Render, view: int) -> dict[str, tuple[float, Tensor]]:
-        return {}
-
-    def log_values(self) -> dict[str, Any]:
-        return {}
-
-    def artifacts(self) -> dict[str, dict[str, Any]]:
-        return {}
-
-    def medium_grid(self, resolution: int) -> dict[str, np.ndarray] | None:
-        return None
 
     def param_groups(self) -> list[dict[str, Any]]:
         lr = self.lrs
