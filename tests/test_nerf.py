@@ -69,12 +69,14 @@ def test_pixel_rays_reach_their_pixel_at_z_depth_t():
     from scipy.spatial.transform import Rotation
 
     rot = torch.tensor(Rotation.from_euler("xyz", [0.3, -0.2, 0.9]).as_matrix(), dtype=torch.float32)
+    from pipelines.raster import Camera
+
     viewmat = torch.eye(4)
     viewmat[:3, :3], viewmat[:3, 3] = rot, torch.tensor([0.5, -1.0, 2.0])
     K = torch.tensor([[80.0, 0, 33.0], [0, 75.0, 21.0], [0, 0, 1]])
     pixels = image_pixels(64, 48)
     assert pixels.shape == (64 * 48, 2) and torch.equal(pixels[1], torch.tensor([1.5, 0.5]))
-    origins, dirs = pixel_rays(viewmat, K, pixels)
+    origins, dirs = pixel_rays(Camera(viewmat=viewmat, K=K, width=64, height=48), pixels)
     points = origins + 2.5 * dirs
     cam = points @ rot.T + viewmat[:3, 3]
     assert torch.allclose(cam[:, 2], torch.full((len(pixels),), 2.5), atol=1e-5)

@@ -22,6 +22,7 @@ import torch
 from torch import Tensor
 
 from ..raster import Camera
+from ..scene.rays import pixel_directions
 from .medium import MediumField, RayIntegrals, trilinear
 
 
@@ -34,10 +35,8 @@ class GaussianMedium:
 
 
 def pixel_rays(camera: Camera, u: Tensor, v: Tensor) -> Tensor:  # u, v [...] pixel coords -> [..., 3] unit dirs
-    """World directions of the rays through pixel positions (u, v) (pixel centres at +0.5)."""
-    fx, fy, cx, cy = camera.intrinsics
-    local = torch.stack([(u - cx) / fx, (v - cy) / fy, torch.ones_like(u)], dim=-1)
-    world = local @ camera.viewmat[:3, :3].to(local.dtype)  # Rᵀ x as a row product
+    """Unit world directions of the rays through pixel positions (u, v) (pixel centres at +0.5)."""
+    world = pixel_directions(camera, u, v)
     return world / world.norm(dim=-1, keepdim=True)
 
 

@@ -70,8 +70,8 @@ class NerfConfig:
             raise ValueError("nerf learning rates must be positive")
 
 
-# Without CUDA: a narrower, shallower network, fewer samples and rays, so that the sample scenes train in
-# minutes on two cores (README "How long it runs" has the measurement). Same maths, smaller numbers.
+# Without CUDA: a narrower, shallower network, fewer samples and rays, 1/17 of the paper's multiply-adds per
+# ray. Same maths, smaller numbers; still 0.7 s a step on the fog sample on 2 cores (README, `--model nerf`).
 CPU_DEFAULTS = NerfConfig(width=128, depth=4, samples=32, fine_samples=32, ray_batch=512)
 
 
@@ -180,7 +180,7 @@ class NerfModel(ModelHooks):
         self.background = nn.Parameter(torch.tensor(background, dtype=torch.float32), requires_grad=learn_background)
         self.learn_background = learn_background
         self.device = torch.device("cpu")
-        self.train_cameras: dict[int, tuple[Tensor, Tensor, float, float]] = {}
+        self.train_cameras: dict[int, tuple[Camera, float, float]] = {}  # view -> (camera, near, far)
 
     # ---- the model interface ----
     def to(self, device: torch.device | str) -> "NerfModel":
@@ -189,8 +189,8 @@ class NerfModel(ModelHooks):
             net.to(self.device)
         self.center, self.points = self.center.to(self.device), self.points.to(self.device)
         self.background = nn.Parameter(self.background.detach().to(self.device), requires_grad=self.learn_background)
-        self.train_cameras = {i: (v.to(self.device), k.to(self.device), n, f)
-                              for i, (v, k, n, f) in self.train_cameras.items()}
+        self.train_cameras = {i: (replace(c, viewmat=c.viewmat.to(self.device), K=c.K.to(self.device)), n, f)
+                              for i, (c, n, f) in self.train_cameras.items()}
         return self
 
     def networks(self) -> list[RadianceMLP]:
@@ -203,8 +203,7 @@ class NerfModel(ModelHooks):
     def attach(self, dataset, train_views: list[int]) -> None:
         for i in train_views:
             cam = camera_from_view(dataset.views[i], self.device)
-            near, far = self.bounds(cam)
-            self.train_cameras[i] = (cam.viewmat, cam.K, near, far)
+            self.train_cameras[i] = (cam, *self.bounds(cam))
 
     def param_groups(self) -> list[dict[str, Any]]:
         cfg = self.config
@@ -288,9 +287,8 @@ class NerfModel(ModelHooks):
         bounds = views.unique_consecutive(return_counts=True)
         start = 0
         for v, count in zip(*(b.tolist() for b in bounds)):
-            viewmat, K, n, f = self.train_cameras[v]
-            px = pixels[start:start + count].to(self.device).float() + 0.5
-            o, d = pixel_rays(viewmat, K, px)
+            camera, n, f = self.train_cameras[v]
+            o, d = pixel_rays(camera, pixels[start:start + count].to(self.device).float() + 0.5)
             origins.append(o)
             dirs.append(d)
             near.append(torch.full((count,), n, device=self.device))
@@ -304,7 +302,7 @@ class NerfModel(ModelHooks):
         parts = []
         for start in range(0, centres.shape[0], self.config.chunk):
             px = centres[start:start + self.config.chunk]
-            o, d = pixel_rays(camera.viewmat, camera.K, px)
+            o, d = pixel_rays(camera, px)
             n = torch.full((px.shape[0],), near, device=self.device)
             parts.append(self.render_rays(o, d, n, torch.full_like(n, far), perturb=False))
         return RayRender(rgb=torch.cat([p.rgb for p in parts]), depth=torch.cat([p.depth for p in parts]),
@@ -330,7 +328,7 @@ class NerfModel(ModelHooks):
 
 def build_nerf(init: GaussianPly, dataset, cfg) -> NerfModel:
     """From the seed cloud (near/far, the bounding sphere) and the dataset's scene normalisation."""
-    config = cfg.nerf if getattr(cfg, "nerf", None) is not None else NerfConfig()
+    config = cfg.nerf if cfg.nerf is not None else NerfConfig()
     points = np.asarray(init.means, np.float32)
     center = np.asarray(dataset.scene_center, np.float32)
     centres = np.stack([np.asarray(v.center, np.float32) for v in dataset.views]) if dataset.views else points[:1]

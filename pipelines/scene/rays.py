@@ -12,17 +12,21 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from ..raster.camera import Camera
 
-def pixel_rays(viewmat: Tensor, K: Tensor, pixels: Tensor) -> tuple[Tensor, Tensor]:
-    """Origins and directions [P, 3] of ``pixels`` [P, 2] (x, y in pixel units, centres at +0.5) for one
-    camera (``viewmat`` [4, 4] world-to-camera, ``K`` [3, 3]); directions have camera z = 1."""
-    rot, t = viewmat[:3, :3], viewmat[:3, 3]
-    x = (pixels[:, 0] - K[0, 2]) / K[0, 0]
-    y = (pixels[:, 1] - K[1, 2]) / K[1, 1]
-    cam_dirs = torch.stack([x, y, torch.ones_like(x)], dim=-1)
-    dirs = cam_dirs @ rot  # rows: Rᵀ d_cam
-    origin = -(rot.T @ t)
-    return origin.expand_as(dirs), dirs
+
+def pixel_directions(camera: Camera, u: Tensor, v: Tensor) -> Tensor:  # u, v [...] -> [..., 3]
+    """World directions, camera z = 1, of the rays through pixel positions (u, v) (centres at +0.5), in the
+    dtype of ``u``."""
+    fx, fy, cx, cy = camera.intrinsics
+    local = torch.stack([(u - cx) / fx, (v - cy) / fy, torch.ones_like(u)], dim=-1)
+    return local @ camera.viewmat[:3, :3].to(local.dtype)  # Rᵀ x as a row product
+
+
+def pixel_rays(camera: Camera, pixels: Tensor) -> tuple[Tensor, Tensor]:
+    """Origins and directions [P, 3] (camera z = 1) of the rays through ``pixels`` [P, 2] (x, y)."""
+    dirs = pixel_directions(camera, pixels[:, 0], pixels[:, 1])
+    return camera.center.to(dirs.dtype).expand_as(dirs), dirs
 
 
 def image_pixels(width: int, height: int, device: torch.device | str = "cpu") -> Tensor:
