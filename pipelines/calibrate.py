@@ -5,6 +5,13 @@ Writes ``WORK/calibrate/``::
     images/        undistorted images (PINHOLE)        sparse/   the undistorted model (COLMAP bin)
     database.db    features and matches (SfM only)     report.json   registration statistics
     manifest.json  inputs, config, outputs, timings
+
+SfM (pycolmap, in-process): optional enhancement of the photos for feature extraction only
+(pipelines.scene.enhance; the undistorted images are always the original pixels), SIFT with settings for
+low contrast when the photos are, exhaustive or sequential matching with loop closure by retrieval
+(pipelines.scene.sequence), incremental mapping, a second pass with permissive settings for the images
+that did not register, and undistortion of the largest model. The same photos and seed give the same
+poses to the last bit on the CPU (see the note under "SfM" below); report.json records every choice.
 """
 
 from __future__ import annotations
@@ -24,7 +31,9 @@ from .io.images import check_images, list_images
 from .scene import colmap as colmap_io
 
 MATCHERS = ("auto", "exhaustive", "sequential")
-EXHAUSTIVE_LIMIT = 100  # auto: exhaustive matching up to this many images, sequential beyond
+# SIFT features per image: enough for 1280x720 frames (about 4-6 k keypoints at COLMAP's settings) while
+# keeping matching, which is quadratic in it, quick on a laptop CPU. COLMAP's default is 8192.
+MAX_FEATURES = 4096
 
 
 @dataclass
@@ -32,7 +41,11 @@ class CalibrateConfig:
     images: Path
     work: Path
     colmap: Path | None = None  # import this model instead of running SfM
-    matcher: str = "auto"
+    matcher: str = "auto"  # auto: sequential on an ordered sequence, exhaustive otherwise
+    enhance: str = "auto"  # feature extraction only: auto | none | wb | clahe | dehaze
+    max_features: int = MAX_FEATURES
+    second_pass: bool = True  # retry the images that did not register with permissive settings
+    fast: bool = False  # multi-threaded bundle adjustment: faster, poses no longer bit-reproducible
     camera_model: str = "SIMPLE_RADIAL"
     single_camera: bool = True
     max_image_size: int = 1600
@@ -82,6 +95,12 @@ def _validate(cfg: CalibrateConfig) -> None:
         raise UserError(f"unknown device {cfg.device!r}; choose auto, cpu or cuda")
     if cfg.matcher not in MATCHERS:
         raise UserError(f"unknown matcher {cfg.matcher!r}; choose one of {', '.join(MATCHERS)}")
+    from .scene.enhance import METHODS
+
+    if cfg.enhance not in METHODS:
+        raise UserError(f"unknown enhancement {cfg.enhance!r}; choose one of {', '.join(METHODS)}")
+    if cfg.max_features < 64:
+        raise UserError(f"--max-features must be at least 64, got {cfg.max_features}")
     if not 0.0 < cfg.min_registered <= 1.0:
         raise UserError(f"--min-registered must be in (0, 1], got {cfg.min_registered}")
     if cfg.mask is not None and not Path(cfg.mask).is_dir():
@@ -98,6 +117,43 @@ def _validate(cfg: CalibrateConfig) -> None:
 
 
 # --------------------------------------------------------------------------------------------- SfM
+#
+# Determinism: COLMAP numbers images in the order its extraction threads finish, so two runs gave
+# different image ids, hence different pair order, initial pair and poses. An ordering pass inserts every
+# image first, single-threaded in name order, at a 32-pixel size with one feature (a fraction of a
+# second), and clears those features; the real extraction then fills the existing rows with whatever
+# thread count. Every RANSAC and mapper seed is set from --seed, and bundle adjustment runs on one
+# thread unless --fast (Ceres' multi-threaded reductions are not bit-reproducible).
+
+SEQUENCE_WINDOW = 10      # sequential matching: each frame with the next 10 (COLMAP's default overlap)
+LOOP_PAIRS_PER_IMAGE = 5  # loop closure: each frame with its 5 most similar frames beyond the window
+LOW_CONTRAST_PEAK = 0.002  # SIFT peak threshold for low-contrast photos (COLMAP's default is 0.02 / 3)
+SECOND_PASS_PEAK = 0.001
+
+
+def _sift_options(cfg: CalibrateConfig, profile: str, device):
+    """pycolmap extraction options for a profile: default, low-contrast or permissive (second pass)."""
+    import pycolmap
+
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = cfg.max_image_size
+    extraction.num_threads = cfg.num_threads
+    extraction.use_gpu = device == pycolmap.Device.cuda
+    extraction.sift.max_num_features = cfg.max_features
+    if profile in ("low-contrast", "permissive"):
+        extraction.sift.peak_threshold = LOW_CONTRAST_PEAK if profile == "low-contrast" else SECOND_PASS_PEAK
+        extraction.sift.estimate_affine_shape = True
+    if profile == "permissive":
+        extraction.sift.domain_size_pooling = True
+    return extraction
+
+
+def _sift_record(extraction, profile: str) -> dict:
+    sift = extraction.sift
+    return {"profile": profile, "max_num_features": int(sift.max_num_features),
+            "peak_threshold": round(float(sift.peak_threshold), 6),
+            "estimate_affine_shape": bool(sift.estimate_affine_shape),
+            "domain_size_pooling": bool(sift.domain_size_pooling), "max_image_size": int(extraction.max_image_size)}
 
 
 def _run_sfm(cfg: CalibrateConfig, names: list[str], ctx: StageContext) -> dict:
@@ -107,40 +163,52 @@ def _run_sfm(cfg: CalibrateConfig, names: list[str], ctx: StageContext) -> dict:
 
     # glog's per-image chatter stays off the console unless -vv; our own errors say what failed.
     pycolmap.logging.minloglevel = 0 if verbosity() >= 2 else 3
-    database = ctx.staging / "database.db"
     if cfg.device == "cuda" and not pycolmap.has_cuda:
         raise UserError("--device cuda: this pycolmap was built without CUDA (use --device auto or cpu)")
     use_cuda = cfg.device == "cuda" or (cfg.device == "auto" and pycolmap.has_cuda)
     device = pycolmap.Device.cuda if use_cuda else pycolmap.Device.cpu
+    pycolmap.set_random_seed(cfg.seed)
 
+    with ctx.timed("enhance"):
+        plan, feature_dir = _enhance(cfg, names, ctx.staging)
+    profile = "low-contrast" if plan.low_contrast and cfg.enhance != "none" else "default"
+    database = ctx.staging / "database.db"
+    extraction = _sift_options(cfg, profile, device)
     with ctx.timed("extract"):
-        _extract(cfg, names, database, device)
-    matcher = cfg.matcher
-    if matcher == "auto":
-        matcher = "exhaustive" if len(names) <= EXHAUSTIVE_LIMIT else "sequential"
+        _insert_in_order(cfg, names, feature_dir, database)
+        _extract(cfg, names, feature_dir, database, extraction, device, "extract features")
     with ctx.timed("match"):
-        _match(cfg, database, len(names), matcher, device)
+        matching = _match_options(cfg, device, guided=profile != "default")
+        choice = _choose_matcher(cfg, names, database)
+        pairs = _pairs(choice, names, database, cfg.seed)
+        _match(database, names, pairs, matching, device, ctx.staging, f"match ({choice['used']})",
+               _verification_options(cfg), cfg.seed)
+        choice["pairs"] = len(pairs)
 
     sfm_dir = ctx.staging / ".sfm"
     sfm_dir.mkdir()
     with ctx.timed("map"):
-        options = pycolmap.IncrementalPipelineOptions()
-        options.random_seed = cfg.seed
-        options.mapper.random_seed = cfg.seed
-        options.triangulation.random_seed = cfg.seed
-        options.num_threads = cfg.num_threads
-        options.ba_use_gpu = device == pycolmap.Device.cuda
-        with console.status(f"incremental mapping of {len(names)} images"):
-            models = _in_thread(
-                lambda: pycolmap.incremental_mapping(database, cfg.images, sfm_dir, options=options)
-            )
+        models = _map(cfg, database, sfm_dir / "pass1", len(names), device)
     if not models:
         raise UserError(
             f"structure from motion failed: no model could be built from {len(names)} images "
             "(too little overlap or texture?)",
             cfg.images,
         )
-    rec = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+    rec = _largest(models)
+    model_dir = sfm_dir / "largest"
+    model_dir.mkdir()
+    rec.write(str(model_dir))
+    passes = {name: 1 for name in _registered_names(rec)}
+    second = None
+    missing_first = [n for n in names if n not in passes]
+    if missing_first and cfg.second_pass:
+        with ctx.timed("second_pass"):
+            second = _second_pass(cfg, names, missing_first, feature_dir, database, model_dir, sfm_dir, device)
+        if second is not None:
+            rec = second
+            rec.write(str(model_dir))
+            passes.update({name: 2 for name in _registered_names(rec) if name not in passes})
     registered = rec.num_reg_images()
     fraction = registered / len(names)
     if fraction < cfg.min_registered:
@@ -150,88 +218,322 @@ def _run_sfm(cfg: CalibrateConfig, names: list[str], ctx: StageContext) -> dict:
             cfg.images,
         )
     report = _statistics(rec, names)
-    report["matcher"] = matcher
+    report["matcher"] = choice
     report["num_models"] = len(models)
+    report["enhance"] = plan.record()
+    report["sift"] = _sift_record(extraction, profile)
+    report["guided_matching"] = bool(matching.guided_matching)
+    report["registered_in_pass"] = {name: passes[name] for name in names if name in passes}
+    if not cfg.second_pass:
+        report["second_pass"] = "off (--no-second-pass)"
+    elif len(missing_first) == 0:
+        report["second_pass"] = "not needed: every image registered in the first pass"
+    else:
+        added = sum(v == 2 for v in passes.values())
+        report["second_pass"] = f"tried {len(missing_first)} image(s), registered {added}"
+    report["determinism"] = {
+        "seed": cfg.seed, "image_ids": "name order",
+        "bundle_adjustment_threads": "all (--fast)" if cfg.fast else 1,
+        "reproducible": not cfg.fast and not use_cuda,
+    }
 
     with ctx.timed("undistort"):
-        model_dir = sfm_dir / "largest"
-        model_dir.mkdir()
-        rec.write(str(model_dir))
+        # Undistort from the original photos: the enhanced copies were for feature extraction only.
         _undistort(model_dir, cfg.images, ctx.staging)
     shutil.rmtree(sfm_dir)
+    if feature_dir != Path(cfg.images):
+        shutil.rmtree(feature_dir)
     report["normalization"] = _normalization(ctx.staging / "sparse")
     return report
 
 
-def _extract(cfg: CalibrateConfig, names: list[str], database: Path, device) -> None:
-    """SIFT on every image, in chunks so that the progress bar moves (one camera shared if asked)."""
+def _registered_names(rec) -> list[str]:
+    return sorted(im.name for im in rec.images.values() if colmap_io.is_registered(im))
+
+
+def _largest(models: dict):
+    return max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+
+
+def _enhance(cfg: CalibrateConfig, names: list[str], staging: Path):
+    """The enhancement plan, and the folder feature extraction reads (the photos themselves when unchanged)."""
+    from .io.images import read_image
+    from .scene import enhance
+
+    def glance(name: str) -> np.ndarray:  # a quarter-size decode: the statistics are percentiles
+        import cv2
+
+        data = np.fromfile(str(Path(cfg.images) / name), dtype=np.uint8)
+        image = cv2.imdecode(data, cv2.IMREAD_REDUCED_COLOR_4 | cv2.IMREAD_IGNORE_ORIENTATION)
+        if image is None:
+            return read_image(Path(cfg.images) / name)  # raises the usual one-line error
+        return np.ascontiguousarray(image[:, :, ::-1])
+
+    def read(name: str) -> np.ndarray:
+        return read_image(Path(cfg.images) / name)
+
+    with console.status("measuring colour cast and contrast"):
+        plan = enhance.plan(cfg.enhance, names, glance)
+    if not plan.changes_pixels:
+        return plan, Path(cfg.images)
+    out = staging / ".enhanced"
+    with progress() as bar:
+        task = bar.add_task(f"enhance for features ({', '.join(plan.record()['applied'])})", total=len(names))
+        enhance.write_enhanced(plan, cfg.images, names, out, read, lambda: bar.advance(task))
+    return plan, out
+
+
+def _reader_options(cfg: CalibrateConfig):
     import pycolmap
 
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.max_image_size = cfg.max_image_size
-    extraction.num_threads = cfg.num_threads
-    extraction.use_gpu = device == pycolmap.Device.cuda
-    chunk = max(1, min(16, len(names) // 10))
-    camera_id = -1
-    with progress() as bar:
-        task = bar.add_task("extract features", total=len(names))
-        for start in range(0, len(names), chunk):
-            reader = pycolmap.ImageReaderOptions()
-            reader.camera_model = cfg.camera_model
-            if cfg.mask is not None:
-                reader.mask_path = str(cfg.mask)
-            mode = pycolmap.CameraMode.PER_IMAGE
-            if cfg.single_camera:
-                mode = pycolmap.CameraMode.SINGLE
-                reader.existing_camera_id = camera_id
-            pycolmap.extract_features(
-                database,
-                cfg.images,
-                image_names=names[start : start + chunk],
-                camera_mode=mode,
-                reader_options=reader,
-                extraction_options=extraction,
-                device=device,
-            )
-            if cfg.single_camera and camera_id == -1:
-                with _open_db(database) as db:
-                    camera_id = int(min(cam.camera_id for cam in db.read_all_cameras()))
-            bar.update(task, completed=min(len(names), start + chunk))
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = cfg.camera_model
+    if cfg.mask is not None:
+        reader.mask_path = str(cfg.mask)
+    return reader
+
+
+def _camera_mode(cfg: CalibrateConfig):
+    import pycolmap
+
+    return pycolmap.CameraMode.SINGLE if cfg.single_camera else pycolmap.CameraMode.PER_IMAGE
+
+
+def _insert_in_order(cfg: CalibrateConfig, names: list[str], image_dir: Path, database: Path) -> None:
+    """Create every image row (and its camera) in name order, without features (see the note above)."""
+    import pycolmap
+
+    ordering = pycolmap.FeatureExtractionOptions()
+    ordering.max_image_size = 32
+    ordering.num_threads = 1
+    ordering.sift.max_num_features = 1
+    _in_thread(lambda token: pycolmap.extract_features(
+        database, image_dir, image_names=names, camera_mode=_camera_mode(cfg), reader_options=_reader_options(cfg),
+        extraction_options=ordering, device=pycolmap.Device.cpu, cancellation_token=token))
     with _open_db(database) as db:
-        n_images = db.num_images()
-    if n_images != len(names):
-        raise UserError(f"feature extraction read {n_images} of {len(names)} images", cfg.images)
+        db.clear_keypoints()
+        db.clear_descriptors()
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+    if [ids.get(n) for n in names] != sorted(ids.values()) or len(ids) != len(names):
+        raise UserError(f"feature extraction read {len(ids)} of {len(names)} images", cfg.images)
 
 
-def _match(cfg: CalibrateConfig, database: Path, n_images: int, matcher: str, device) -> None:
+def _extract(cfg: CalibrateConfig, names: list[str], image_dir: Path, database: Path, extraction, device,
+             label: str) -> None:
+    """SIFT into the existing image rows in one call (the bar counts the images that have keypoints)."""
+    import pycolmap
+
+    with _open_db(database) as db:
+        ids = [im.image_id for im in db.read_all_images() if im.name in set(names)]
+
+    def done() -> int:
+        with _open_db(database) as db:
+            return sum(bool(db.exists_keypoints(i)) for i in ids)
+
+    with progress() as bar:
+        task = bar.add_task(label, total=len(names))
+
+        def poll() -> None:
+            try:
+                bar.update(task, completed=done())
+            except Exception:  # the writer holds the lock; try again next tick
+                pass
+
+        _in_thread(lambda token: pycolmap.extract_features(
+            database, image_dir, image_names=names, camera_mode=_camera_mode(cfg),
+            reader_options=_reader_options(cfg), extraction_options=extraction, device=device,
+            cancellation_token=token), poll, interval=0.5)
+        missing = len(names) - done()
+        bar.update(task, completed=len(names) - missing)
+    if missing:
+        raise UserError(f"feature extraction failed on {missing} of {len(names)} image(s)", cfg.images)
+
+
+def _match_options(cfg: CalibrateConfig, device, guided: bool):
     import pycolmap
 
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = cfg.num_threads
     matching.use_gpu = device == pycolmap.Device.cuda
-    if matcher == "exhaustive":
-        total = n_images * (n_images - 1) // 2
-        call = lambda: pycolmap.match_exhaustive(database, matching_options=matching, device=device)  # noqa: E731
-    else:
-        pairing = pycolmap.SequentialPairingOptions()
-        overlap = pairing.overlap
-        total = sum(min(overlap, n_images - 1 - i) for i in range(n_images))
-        call = lambda: pycolmap.match_sequential(  # noqa: E731
-            database, matching_options=matching, pairing_options=pairing, device=device
-        )
+    matching.guided_matching = guided
+    return matching
+
+
+def _verification_options(cfg: CalibrateConfig, permissive: bool = False):
+    import pycolmap
+
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = cfg.seed
+    if permissive:
+        verification.min_num_inliers = 10
+    return verification
+
+
+def _choose_matcher(cfg: CalibrateConfig, names: list[str], database: Path) -> dict:
+    """exhaustive or sequential, and why (auto: a numeric run of names or neighbours far more alike)."""
+    from .scene import sequence
+
+    if cfg.matcher != "auto":
+        return {"requested": cfg.matcher, "used": cfg.matcher, "reason": "asked for"}
+    if len(names) <= 2 * SEQUENCE_WINDOW + 1:
+        return {"requested": "auto", "used": "exhaustive",
+                "reason": f"{len(names)} images: a sequence window of {SEQUENCE_WINDOW} matches nearly every pair"}
+    if sequence.numeric_run(names):
+        return {"requested": "auto", "used": "sequential",
+                "reason": f"names form a numeric run ({sequence.describe_names(names)})"}
+    similarity = _similarity(names, database, cfg.seed)
+    ordered, ratio = sequence.looks_sequential(similarity, SEQUENCE_WINDOW)
+    if ordered:
+        return {"requested": "auto", "used": "sequential", "neighbour_ratio": round(ratio, 3),
+                "reason": f"consecutive images are {ratio:.1f}x more alike than distant ones "
+                          f"(> {sequence.SEQUENCE_RATIO:g})"}
+    return {"requested": "auto", "used": "exhaustive", "neighbour_ratio": round(ratio, 3),
+            "reason": f"no order in names or content (neighbour similarity ratio {ratio:.1f} "
+                      f"<= {sequence.SEQUENCE_RATIO:g})"}
+
+
+def _similarity(names: list[str], database: Path, seed: int) -> np.ndarray:
+    from .scene import sequence
+
+    with _open_db(database) as db:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        descriptors = [np.asarray(db.read_descriptors(ids[n]).data) for n in names]
+    return sequence.similarity_matrix(descriptors, seed=seed)
+
+
+def _pairs(choice: dict, names: list[str], database: Path, seed: int) -> list[tuple[str, str]]:
+    """The image pairs to match: all of them, or the sequence window plus retrieved loop closures."""
+    from .scene import sequence
+
+    n = len(names)
+    if choice["used"] == "exhaustive":
+        return [(names[i], names[j]) for i in range(n) for j in range(i + 1, n)]
+    window = sequence.sequential_pairs(n, SEQUENCE_WINDOW)
+    loops = sequence.loop_pairs(_similarity(names, database, seed), LOOP_PAIRS_PER_IMAGE, SEQUENCE_WINDOW + 1)
+    choice.update(window=SEQUENCE_WINDOW, loop_closure_pairs=len(loops - window))
+    return [(names[i], names[j]) for i, j in sorted(window | loops)]
+
+
+def _match(database: Path, names: list[str], pairs: list[tuple[str, str]], matching, device, staging: Path,
+           label: str, verification, seed: int) -> None:
+    """Match and verify the given pairs (pairs already in the database are skipped by COLMAP)."""
+    import pycolmap
+
+    pairs_file = staging / ".pairs.txt"
+    pairs_file.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    pairing = pycolmap.ImportedPairingOptions()
+    pairing.match_list_path = pairs_file
+    with _open_db(database) as db:
+        already = db.num_matched_image_pairs()
+    total = len(pairs)
     with progress() as bar:
-        task = bar.add_task(f"match ({matcher})", total=total)
+        task = bar.add_task(label, total=total)
 
         def poll() -> None:
             try:
                 with _open_db(database) as db:
-                    done = db.num_verified_image_pairs()
-                bar.update(task, completed=min(done, total))
+                    done = db.num_matched_image_pairs() - already
+                bar.update(task, completed=min(max(done, 0), total))
             except Exception:  # the writer holds the lock; try again next tick
                 pass
 
-        _in_thread(call, poll)
+        _in_thread(lambda token: pycolmap.match_image_pairs(
+            database, matching_options=matching, pairing_options=pairing,
+            verification_options=verification,
+            device=device, cancellation_token=token), poll, seed=seed)
         bar.update(task, completed=total)
+    pairs_file.unlink()
+
+
+def _mapping_options(cfg: CalibrateConfig, device, permissive: bool = False):
+    import pycolmap
+
+    options = pycolmap.IncrementalPipelineOptions()
+    options.random_seed = cfg.seed
+    options.mapper.random_seed = cfg.seed
+    options.triangulation.random_seed = cfg.seed
+    options.num_threads = cfg.num_threads
+    options.ba_use_gpu = device == pycolmap.Device.cuda
+    if not cfg.fast:
+        options.ba_min_num_residuals_for_cpu_multi_threading = 2**31 - 1  # one-thread BA: bit-reproducible
+    if permissive:
+        options.min_num_matches = 10
+        options.mapper.abs_pose_min_num_inliers = 15
+        options.mapper.abs_pose_min_inlier_ratio = 0.15
+    return options
+
+
+def _map(cfg: CalibrateConfig, database: Path, out: Path, n_images: int, device, input_path: Path | None = None,
+         permissive: bool = False, label: str = "incremental mapping") -> dict:
+    import pycolmap
+
+    out.mkdir(parents=True)
+    options = _mapping_options(cfg, device, permissive)
+    registered = {"n": 0}
+
+    def next_image() -> None:  # called by the mapper (its thread) before each new image is registered
+        registered["n"] += 1
+
+    with progress() as bar:
+        task = bar.add_task(f"{label} (images tried)", total=n_images)
+        models = _in_thread(
+            lambda token: pycolmap.incremental_mapping(
+                database, cfg.images, out, options=options, input_path=str(input_path or ""),
+                next_image_callback=next_image, cancellation_token=token),
+            lambda: bar.update(task, completed=min(registered["n"], n_images)), seed=cfg.seed)
+        bar.update(task, completed=n_images)
+    return models or {}
+
+
+def _second_pass(cfg: CalibrateConfig, names: list[str], missing: list[str], feature_dir: Path, database: Path,
+                 model_dir: Path, sfm_dir: Path, device):
+    """Permissive SIFT and matching for the images that did not register, then mapping continues.
+
+    A fresh database keeps the registered images' features and matches (same ids, by the ordering
+    pass); the missing images get new features (lower peak threshold, domain-size pooling, affine
+    shape) and are matched against every image with guided matching; the mapper resumes from the
+    first model with looser registration thresholds. Returns the new model, or None if it is no better.
+    """
+    import pycolmap
+
+    info(f"calibrate: {len(missing)} image(s) did not register; second pass with permissive settings")
+    second_db = sfm_dir / "database2.db"
+    _insert_in_order(cfg, names, feature_dir, second_db)
+    keep = set(names) - set(missing)
+    with _open_db(database) as old, _open_db(second_db) as new:
+        ids = {im.name: im.image_id for im in old.read_all_images()}
+        new_ids = {im.name: im.image_id for im in new.read_all_images()}
+        if ids != new_ids:
+            return None
+        kept_ids = {ids[n] for n in keep}
+        for name in sorted(keep):
+            new.write_keypoints(ids[name], old.read_keypoints(ids[name]))
+            new.write_descriptors(ids[name], old.read_descriptors(ids[name]))
+        pair_ids, matches = old.read_all_matches()
+        for pair_id, m in zip(pair_ids, matches):
+            a, b = pycolmap.pair_id_to_image_pair(pair_id)
+            if a in kept_ids and b in kept_ids:
+                new.write_matches(a, b, m)
+        pair_ids, geometries = old.read_two_view_geometries()
+        for pair_id, g in zip(pair_ids, geometries):
+            a, b = pycolmap.pair_id_to_image_pair(pair_id)
+            if a in kept_ids and b in kept_ids:
+                new.write_two_view_geometry(a, b, g)
+    extraction = _sift_options(cfg, "permissive", device)
+    _extract(cfg, missing, feature_dir, second_db, extraction, device, "extract features (second pass)")
+    pairs = sorted({tuple(sorted((m, other))) for m in missing for other in names if other != m})
+    _match(second_db, names, pairs, _match_options(cfg, device, guided=True), device, sfm_dir,
+           "match (second pass)", _verification_options(cfg, permissive=True), cfg.seed)
+    models = _map(cfg, second_db, sfm_dir / "pass2", len(names), device, input_path=model_dir, permissive=True,
+                  label="mapping (second pass)")
+    if not models:
+        return None
+    best = _largest(models)
+    before = pycolmap.Reconstruction(str(model_dir)).num_reg_images()
+    if best.num_reg_images() <= before:
+        return None
+    shutil.move(str(second_db), database)
+    return best
 
 
 def _open_db(database: Path):
@@ -241,22 +543,36 @@ def _open_db(database: Path):
     return pycolmap.Database.open(str(database))
 
 
-def _in_thread(call, poll=None, interval: float = 0.25):
-    """Run a GIL-releasing pycolmap call in a worker thread; the main thread polls for progress."""
+def _in_thread(call, poll=None, interval: float = 0.25, seed: int = 0):
+    """Run a GIL-releasing pycolmap call in a worker thread; the main thread polls for progress.
+
+    ``call(token)`` gets a pycolmap CancellationToken: on Ctrl-C the token is cancelled, the worker is
+    given a moment to stop, and KeyboardInterrupt propagates (the stage's staging folder is discarded).
+    COLMAP's random generator is per thread, so the worker seeds its own with ``seed``.
+    """
+    import pycolmap
+
+    token = pycolmap.CancellationToken()
     result: dict = {}
 
     def target() -> None:
         try:
-            result["value"] = call()
+            pycolmap.set_random_seed(seed)
+            result["value"] = call(token)
         except BaseException as exc:  # re-raised in the caller's thread
             result["error"] = exc
 
     worker = threading.Thread(target=target, daemon=True)
     worker.start()
-    while worker.is_alive():
-        worker.join(interval)
-        if poll is not None:
-            poll()
+    try:
+        while worker.is_alive():
+            worker.join(interval)
+            if poll is not None:
+                poll()
+    except KeyboardInterrupt:
+        token.cancel()
+        worker.join(10.0)
+        raise
     if "error" in result:
         raise result["error"]
     return result.get("value")
@@ -309,7 +625,7 @@ def _undistort(model_dir: Path, image_dir: Path, staging: Path) -> None:
 
     out = staging / ".undistort"
     with console.status("undistorting images to PINHOLE"):
-        _in_thread(lambda: pycolmap.undistort_images(out, model_dir, image_dir))
+        _in_thread(lambda _token: pycolmap.undistort_images(out, model_dir, image_dir))
     shutil.move(str(out / "images"), staging / "images")
     shutil.move(str(out / "sparse"), staging / "sparse")
     shutil.rmtree(out)

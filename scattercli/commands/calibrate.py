@@ -15,7 +15,20 @@ from ..options import force_opt, images_arg, output_opt, seed_opt, threads_opt
 @click.option("--colmap", "colmap_model", type=click.Path(path_type=Path), default=None,
               help="Import this COLMAP model (sparse folder, bin or txt) instead of running SfM.")
 @click.option("--matcher", type=click.Choice(["auto", "exhaustive", "sequential"]), default="auto", show_default=True,
-              help="auto: exhaustive up to 100 images, sequential beyond.")
+              help="auto: sequential (a window of 10 plus loop closure by retrieval) when the names form a "
+                   "numeric run or neighbouring photos are far more alike than distant ones; exhaustive "
+                   "otherwise. The choice and its reason go in report.json.")
+@click.option("--enhance", type=click.Choice(["auto", "none", "wb", "clahe", "dehaze"]), default="auto",
+              show_default=True,
+              help="Enhance the photos for feature extraction only (training sees the originals): white "
+                   "balance over the set, CLAHE on lightness, or haze-lines dehazing; auto decides per "
+                   "photo from its colour cast and contrast. none: plain pycolmap SIFT.")
+@click.option("--max-features", type=int, default=4096, show_default=True,
+              help="SIFT features per image (COLMAP's default is 8192).")
+@click.option("--second-pass/--no-second-pass", default=True, show_default=True,
+              help="Retry images that did not register with permissive SIFT and matching.")
+@click.option("--fast", is_flag=True,
+              help="Multi-threaded bundle adjustment: quicker, but two runs no longer give identical poses.")
 @click.option("--camera-model", default="SIMPLE_RADIAL", show_default=True, help="COLMAP camera model for SfM.")
 @click.option("--single-camera/--camera-per-image", default=True, show_default=True,
               help="One shared camera for all photos, or one per photo.")
@@ -33,17 +46,20 @@ from ..options import force_opt, images_arg, output_opt, seed_opt, threads_opt
 @threads_opt
 def command(images: Path, work: Path, colmap_model: Path | None, matcher: str, camera_model: str,
             single_camera: bool, max_image_size: int, mask: Path | None, skip_bad: bool,
-            min_registered: float, device: str, seed: int, force: bool, num_threads: int | None) -> None:
+            min_registered: float, device: str, seed: int, force: bool, num_threads: int | None, enhance: str,
+            max_features: int, second_pass: bool, fast: bool) -> None:
     """Camera poses for the photos in IMAGES, written to WORK/calibrate/.
 
     Runs pycolmap in-process (SIFT, matching, incremental mapping), keeps the largest model and
-    undistorts it to PINHOLE; or, with --colmap, imports an existing model.
+    undistorts it to PINHOLE; or, with --colmap, imports an existing model. Murky or hazy photos are
+    enhanced for feature extraction (--enhance), and the same photos and --seed give the same poses.
 
     \b
     Examples:
       scatter-recon calibrate photos/ -o work/
       scatter-recon calibrate photos/ -o work/ --colmap photos/../sparse/0
       scatter-recon calibrate photos/ -o work/ --matcher sequential --mask masks/
+      scatter-recon calibrate dive/ -o work/ --enhance wb
     """
     from pipelines.calibrate import CalibrateConfig, run
 
@@ -51,4 +67,5 @@ def command(images: Path, work: Path, colmap_model: Path | None, matcher: str, c
                         camera_model=camera_model, single_camera=single_camera,
                         max_image_size=max_image_size, mask=mask, skip_bad=skip_bad,
                         min_registered=min_registered, seed=seed, device=device, force=force,
+                        enhance=enhance, max_features=max_features, second_pass=second_pass, fast=fast,
                         num_threads=-1 if num_threads is None else num_threads))
