@@ -298,6 +298,13 @@ def test_sfm_on_fog_sample_recovers_true_cameras(tmp_path):
     radius = colmap_io.scene_normalization(np.array(list(truth.values())))["radius"]
     error = centre_alignment_error(centres(work / "calibrate" / "sparse"), truth, radius)
     assert error < 0.01, f"worst camera centre is off by {error:.2%} of the camera-centre radius"
+    # 28 numbered frames: auto matches them as a sequence (window + loop closure), not every pair;
+    # fog at this density is neither cast nor low-contrast enough to be enhanced.
+    assert report["matcher"]["used"] == "sequential" and "numeric run" in report["matcher"]["reason"]
+    assert report["matcher"]["pairs"] < 28 * 27 // 2 and report["matcher"]["loop_closure_pairs"] > 0
+    assert report["enhance"]["applied"] == ["none"] and report["sift"]["profile"] == "default"
+    assert set(report["registered_in_pass"].values()) == {1}
+    assert report["sift"]["max_num_features"] == 4096
 
 
 def test_killed_calibrate_leaves_no_done_manifest_and_reruns(synthetic_radial, tmp_path):
@@ -322,3 +329,86 @@ def test_killed_calibrate_leaves_no_done_manifest_and_reruns(synthetic_radial, t
     assert result.exit_code == 0, result.output
     assert json.loads((work / "calibrate" / "manifest.json").read_text())["status"] == "done"
     assert not list(work.glob(".calibrate.staging-*")), "the killed run's staging folder was not cleaned up"
+
+
+# ------------------------------------------------------------------------- murky water, sequences
+
+
+@pytest.fixture(scope="module")
+def murky(tmp_path_factory) -> Path:
+    """A small underwater scene so attenuated (mean transmission about 0.1) that plain SIFT finds too little."""
+    from pipelines.synthesize import SynthConfig
+    from pipelines.synthesize import run as synth
+
+    out = tmp_path_factory.mktemp("murky") / "scene"
+    synth(SynthConfig(out=out, preset="underwater", views=20, size=(320, 240), beta_d=(0.7, 0.35, 0.29),
+                      beta_b=(0.7, 0.35, 0.29), noise_std=0.01, gt="test"))
+    return out
+
+
+def test_enhance_auto_registers_murky_views_that_plain_sift_cannot(murky, tmp_path):
+    plain, auto = tmp_path / "plain", tmp_path / "auto"
+    invoke("calibrate", murky / "images", "-o", plain, "--enhance", "none", "--min-registered", "0.01")
+    plain_report = plain / "calibrate" / "report.json"
+    plain_registered = json.loads(plain_report.read_text())["registered"] if plain_report.exists() else 0
+    result = invoke("calibrate", murky / "images", "-o", auto, "--camera-model", "PINHOLE")
+    assert result.exit_code == 0, result.output
+    report = json.loads((auto / "calibrate" / "report.json").read_text())
+    assert report["registered"] > plain_registered
+    assert report["registered"] == report["total"] == 20
+    # The choice and its evidence are recorded: a strong blue-green cast and a narrow lightness span.
+    assert report["enhance"]["method"] == "auto" and report["enhance"]["applied"] == ["wb+clahe"]
+    first = report["enhance"]["per_image"]["0000.png"]
+    assert first["steps"] == ["wb", "clahe"] and first["cast"] > 0.4 and first["contrast"] < 0.3
+    assert report["sift"]["profile"] == "low-contrast" and report["guided_matching"] is True
+    truth = centres(murky / "sparse" / "0")
+    radius = colmap_io.scene_normalization(np.array(list(truth.values())))["radius"]
+    errors = centre_alignment_errors(centres(auto / "calibrate" / "sparse"), truth, radius)
+    assert errors.max() < 0.02, f"worst camera centre is off by {errors.max():.2%} of the scene radius"
+    # Training gets the original pixels: the undistorted PINHOLE images equal the photos, not the enhanced copies.
+    from pipelines.io.images import read_image
+    from pipelines.scene.enhance import apply
+
+    original = read_image(murky / "images" / "0000.png").astype(int)
+    undistorted = read_image(auto / "calibrate" / "images" / "0000.png").astype(int)
+    enhanced = apply(original.astype(np.uint8), first["steps"], report["enhance"]["wb_gains"]).astype(int)
+    assert np.abs(undistorted - original).mean() < 1.0
+    assert np.abs(enhanced - original).mean() > 20.0
+    assert not list((auto / "calibrate").rglob(".enhanced"))
+
+    # The same command again gives the same poses and cameras, to the last bit.
+    again = tmp_path / "again"
+    assert invoke("calibrate", murky / "images", "-o", again, "--camera-model", "PINHOLE").exit_code == 0
+    first_model = colmap_io.read_model(auto / "calibrate" / "sparse")
+    second_model = colmap_io.read_model(again / "calibrate" / "sparse")
+    poses = {im.name: colmap_io.cam_from_world(im) for im in first_model.images.values()}
+    for image in second_model.images.values():
+        np.testing.assert_array_equal(colmap_io.cam_from_world(image), poses[image.name])
+    np.testing.assert_array_equal(*(np.array([c.params for c in m.cameras.values()])
+                                    for m in (first_model, second_model)))
+    assert report["determinism"]["reproducible"] is True
+
+
+def test_matcher_auto_sequential_on_numbered_frames_exhaustive_on_unordered(tmp_path):
+    scene = Path(__file__).resolve().parents[1] / "sample_data" / "fog"
+    truth = centres(scene / "sparse" / "0")
+    radius = colmap_io.scene_normalization(np.array(list(truth.values())))["radius"]
+    # The same 28 photos under shuffled names with no numbers, e.g. "tide-kelp.png".
+    words = ["reef", "kelp", "tide", "silt", "drift", "coral", "shoal", "brine"]
+    rng = np.random.default_rng(3)
+    shuffled = tmp_path / "unordered"
+    shuffled.mkdir()
+    renamed = {}
+    for name, k in zip(sorted(truth), rng.permutation(len(truth))):
+        renamed[name] = f"{words[k % 8]}-{words[k // 8]}.png"
+        shutil.copy2(scene / "images" / name, shuffled / renamed[name])
+    work = tmp_path / "work"
+    result = invoke("calibrate", shuffled, "-o", work)
+    assert result.exit_code == 0, result.output
+    report = json.loads((work / "calibrate" / "report.json").read_text())
+    assert report["matcher"]["used"] == "exhaustive" and "no order" in report["matcher"]["reason"]
+    assert report["matcher"]["pairs"] == 28 * 27 // 2
+    assert report["registered"] == 28
+    got = {name: centres(work / "calibrate" / "sparse")[renamed[name]] for name in truth}
+    assert centre_alignment_error(got, truth, radius) < 0.01
+
