@@ -189,26 +189,27 @@ def _run_sfm(cfg: CalibrateConfig, names: list[str], ctx: StageContext) -> dict:
     sfm_dir.mkdir()
     with ctx.timed("map"):
         models = _map(cfg, database, sfm_dir / "pass1", len(names), device)
-    if not models:
+    model_dir = sfm_dir / "largest"
+    model_dir.mkdir()
+    rec = _largest(models) if models else None
+    if rec is not None:
+        rec.write(str(model_dir))
+    passes = {name: 1 for name in _registered_names(rec)} if rec is not None else {}
+    missing_first = [n for n in names if n not in passes]
+    if missing_first and cfg.second_pass:
+        with ctx.timed("second_pass"):
+            second = _second_pass(cfg, names, missing_first, feature_dir, database,
+                                  model_dir if rec is not None else None, sfm_dir, device, pairs)
+        if second is not None:
+            rec = second
+            rec.write(str(model_dir))
+            passes.update({name: 2 for name in _registered_names(rec) if name not in passes})
+    if rec is None:
         raise UserError(
             f"structure from motion failed: no model could be built from {len(names)} images "
             "(too little overlap or texture?)",
             cfg.images,
         )
-    rec = _largest(models)
-    model_dir = sfm_dir / "largest"
-    model_dir.mkdir()
-    rec.write(str(model_dir))
-    passes = {name: 1 for name in _registered_names(rec)}
-    second = None
-    missing_first = [n for n in names if n not in passes]
-    if missing_first and cfg.second_pass:
-        with ctx.timed("second_pass"):
-            second = _second_pass(cfg, names, missing_first, feature_dir, database, model_dir, sfm_dir, device)
-        if second is not None:
-            rec = second
-            rec.write(str(model_dir))
-            passes.update({name: 2 for name in _registered_names(rec) if name not in passes})
     registered = rec.num_reg_images()
     fraction = registered / len(names)
     if fraction < cfg.min_registered:
@@ -486,13 +487,14 @@ def _map(cfg: CalibrateConfig, database: Path, out: Path, n_images: int, device,
 
 
 def _second_pass(cfg: CalibrateConfig, names: list[str], missing: list[str], feature_dir: Path, database: Path,
-                 model_dir: Path, sfm_dir: Path, device):
+                 model_dir: Path | None, sfm_dir: Path, device, first_pairs: list[tuple[str, str]]):
     """Permissive SIFT and matching for the images that did not register, then mapping continues.
 
     A fresh database keeps the registered images' features and matches (same ids, by the ordering
     pass); the missing images get new features (lower peak threshold, domain-size pooling, affine
-    shape) and are matched against every image with guided matching; the mapper resumes from the
-    first model with looser registration thresholds. Returns the new model, or None if it is no better.
+    shape) and are matched against every image with guided matching (when no model was built at all,
+    the first pass's pairs are matched again); the mapper resumes from the first model, if any, with
+    looser registration thresholds. Returns the new model, or None if it is no better.
     """
     import pycolmap
 
@@ -521,7 +523,10 @@ def _second_pass(cfg: CalibrateConfig, names: list[str], missing: list[str], fea
                 new.write_two_view_geometry(a, b, g)
     extraction = _sift_options(cfg, "permissive", device)
     _extract(cfg, missing, feature_dir, second_db, extraction, device, "extract features (second pass)")
-    pairs = sorted({tuple(sorted((m, other))) for m in missing for other in names if other != m})
+    if len(missing) == len(names):
+        pairs = first_pairs
+    else:
+        pairs = sorted({tuple(sorted((m, other))) for m in missing for other in names if other != m})
     _match(second_db, names, pairs, _match_options(cfg, device, guided=True), device, sfm_dir,
            "match (second pass)", _verification_options(cfg, permissive=True), cfg.seed)
     models = _map(cfg, second_db, sfm_dir / "pass2", len(names), device, input_path=model_dir, permissive=True,
@@ -529,7 +534,7 @@ def _second_pass(cfg: CalibrateConfig, names: list[str], missing: list[str], fea
     if not models:
         return None
     best = _largest(models)
-    before = pycolmap.Reconstruction(str(model_dir)).num_reg_images()
+    before = pycolmap.Reconstruction(str(model_dir)).num_reg_images() if model_dir is not None else 0
     if best.num_reg_images() <= before:
         return None
     shutil.move(str(second_db), database)

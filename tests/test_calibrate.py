@@ -348,7 +348,9 @@ def murky(tmp_path_factory) -> Path:
 
 def test_enhance_auto_registers_murky_views_that_plain_sift_cannot(murky, tmp_path):
     plain, auto = tmp_path / "plain", tmp_path / "auto"
-    invoke("calibrate", murky / "images", "-o", plain, "--enhance", "none", "--min-registered", "0.01")
+    # Plain pycolmap: no enhancement, default SIFT, one pass.
+    invoke("calibrate", murky / "images", "-o", plain, "--enhance", "none", "--no-second-pass", "--min-registered",
+           "0.01")
     plain_report = plain / "calibrate" / "report.json"
     plain_registered = json.loads(plain_report.read_text())["registered"] if plain_report.exists() else 0
     result = invoke("calibrate", murky / "images", "-o", auto, "--camera-model", "PINHOLE")
@@ -387,6 +389,22 @@ def test_enhance_auto_registers_murky_views_that_plain_sift_cannot(murky, tmp_pa
     np.testing.assert_array_equal(*(np.array([c.params for c in m.cameras.values()])
                                     for m in (first_model, second_model)))
     assert report["determinism"]["reproducible"] is True
+
+
+def test_second_pass_registers_what_the_first_could_not(murky, tmp_path):
+    # Without enhancement the first pass builds no model at all; the permissive second pass (lower SIFT
+    # peak threshold, domain-size pooling, affine shape, guided matching) registers every view.
+    work = tmp_path / "work"
+    result = invoke("calibrate", murky / "images", "-o", work, "--enhance", "none")
+    assert result.exit_code == 0, result.output
+    report = json.loads((work / "calibrate" / "report.json").read_text())
+    assert report["registered"] == 20
+    assert set(report["registered_in_pass"].values()) == {2} and len(report["registered_in_pass"]) == 20
+    assert report["second_pass"] == "tried 20 image(s), registered 20"
+    assert "second_pass" in report["timings_s"]
+    truth = centres(murky / "sparse" / "0")
+    radius = colmap_io.scene_normalization(np.array(list(truth.values())))["radius"]
+    assert centre_alignment_error(centres(work / "calibrate" / "sparse"), truth, radius) < 0.02
 
 
 def test_matcher_auto_sequential_on_numbered_frames_exhaustive_on_unordered(tmp_path):
