@@ -3,6 +3,16 @@
 Prints one JSON line: wall time and peak memory of both, their ratio, and both registration counts.
 Goal: the same images registered, and no slower than the COLMAP CLI.
 
+``--sequence``: instead, video-like sequences, our defaults against the previous defaults side by side:
+
+- the 71 beer frames (540x960, a hand-held orbit): ``calibrate`` as it is now (``--matcher auto`` picks
+  sequential matching with loop closure, 4096 features, one-thread bundle adjustment) against the previous
+  release's defaults, reproduced with flags (``--matcher exhaustive --max-features 8192 --enhance none
+  --no-second-pass --fast``). Goal: all 71 registered in at most half the time.
+- a synthetic underwater sequence rendered by ``synth`` (41 frames at 1280x720 along a 140-degree path,
+  true poses known): auto (sequential) against exhaustive matching, time and camera-centre error after
+  similarity alignment. Goals: at most 120 s on 2 cores, and no less accurate than exhaustive.
+
 Images: 25 consecutive frames of ../shared/data/beer (0053-0070, 0000-0006), resized to 540x960, the same
 subset the tests use. Both tools run with one shared SIMPLE_RADIAL camera, SIFT on the CPU with
 max_image_size 1600, exhaustive matching, incremental mapping, and undistortion.
@@ -68,7 +78,90 @@ def timed(commands: list[list[str]]) -> tuple[float, float]:
     return time.perf_counter() - t0, peak_kb / 1024
 
 
+def _calibrate(images: Path, work: Path, *flags: str) -> tuple[float, dict]:
+    seconds, _ = timed([[str(Path(sys.executable).parent / "scatter-recon"), "-q", "calibrate", str(images),
+                         "-o", str(work), *flags]])
+    return seconds, json.loads((work / "calibrate" / "report.json").read_text())
+
+
+def _centre_errors(work: Path, truth_model: Path) -> dict:
+    import numpy as np
+
+    sys.path.insert(0, str(REPO))
+    from pipelines.scene import colmap as colmap_io
+
+    truth = colmap_io.camera_centers(colmap_io.read_model(truth_model))
+    got = colmap_io.camera_centers(colmap_io.read_model(work / "calibrate" / "sparse"))
+    names = sorted(set(truth) & set(got))
+    A, B = np.array([got[n] for n in names]), np.array([truth[n] for n in names])
+    s, R, t = colmap_io.umeyama_similarity(A, B)
+    radius = colmap_io.scene_normalization(np.array(list(truth.values())))["radius"]
+    err = np.linalg.norm((s * (R @ A.T)).T + t - B, axis=1) / radius
+    return {"max_pct": round(100 * float(err.max()), 4), "rms_pct": round(100 * float(np.sqrt((err**2).mean())), 4)}
+
+
+PREVIOUS_DEFAULTS = ("--matcher", "exhaustive", "--max-features", "8192", "--enhance", "none", "--no-second-pass",
+                     "--fast")
+
+
+def sequence_main() -> None:
+    if not BEER.is_dir():
+        sys.exit(f"bench_calibrate: test data not found at {BEER}")
+    import cv2
+
+    with tempfile.TemporaryDirectory(prefix="bench_calibrate_seq_") as tmp:
+        tmp = Path(tmp)
+        frames = tmp / "beer"
+        frames.mkdir()
+        for path in sorted(BEER.iterdir()):
+            image = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+            image = cv2.resize(image, (540, 960), interpolation=cv2.INTER_AREA)
+            cv2.imwrite(str(frames / path.name), image, [cv2.IMWRITE_JPEG_QUALITY, 95])
+        previous_s, previous = _calibrate(frames, tmp / "previous", *PREVIOUS_DEFAULTS)
+        ours_s, ours = _calibrate(frames, tmp / "ours")
+
+        scene = tmp / "synthetic"
+        subprocess.run([str(Path(sys.executable).parent / "scatter-recon"), "-q", "synth", str(scene), "--preset",
+                        "underwater", "--views", "41", "--size", "1280x720", "--arc", "140", "--gt", "test"],
+                       check=True, stdout=subprocess.DEVNULL)
+        auto_s, auto = _calibrate(scene / "images", tmp / "seq_auto")
+        exhaustive_s, exhaustive = _calibrate(scene / "images", tmp / "seq_exhaustive", "--matcher", "exhaustive")
+        auto_err = _centre_errors(tmp / "seq_auto", scene / "sparse" / "0")
+        exhaustive_err = _centre_errors(tmp / "seq_exhaustive", scene / "sparse" / "0")
+        result = {
+            "benchmark": "calibrate_sequence",
+            "cpu_count": os.cpu_count(),
+            "beer_frames": len(list(frames.iterdir())),
+            "beer_previous_defaults_s": round(previous_s, 2),
+            "beer_previous_registered": previous["registered"],
+            "beer_s": round(ours_s, 2),
+            "beer_registered": ours["registered"],
+            "beer_matcher": ours["matcher"]["used"],
+            "beer_pairs": {"ours": ours["matcher"]["pairs"], "previous": previous["matcher"]["pairs"]},
+            "beer_timings_s": {"ours": ours["timings_s"], "previous": previous["timings_s"]},
+            "ratio": round(ours_s / previous_s, 3),  # goal: <= 0.5 with every frame registered
+            "synthetic_1280x720_frames": auto["total"],
+            "synthetic_auto_s": round(auto_s, 2),
+            "synthetic_auto_registered": auto["registered"],
+            "synthetic_auto_matcher": auto["matcher"]["used"],
+            "synthetic_auto_centre_error": auto_err,
+            "synthetic_exhaustive_s": round(exhaustive_s, 2),
+            "synthetic_exhaustive_registered": exhaustive["registered"],
+            "synthetic_exhaustive_centre_error": exhaustive_err,
+            "goal": "beer: all registered, ratio <= 0.5; synthetic: auto <= 120 s, error no worse than exhaustive",
+        }
+        result["meets_goal"] = (
+            result["beer_registered"] == result["beer_frames"] and result["ratio"] <= 0.5
+            and auto_s <= 120 and auto["registered"] == auto["total"]
+            and auto_err["max_pct"] <= max(exhaustive_err["max_pct"] * 1.1, exhaustive_err["max_pct"] + 0.05)
+        )
+        print(json.dumps(result))
+
+
 def main() -> None:
+    if "--sequence" in sys.argv[1:]:
+        sequence_main()
+        return
     os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")  # the COLMAP CLI links Qt; no display here
     if not BEER.is_dir():
         sys.exit(f"bench_calibrate: test data not found at {BEER}")

@@ -31,9 +31,12 @@ from .io.images import check_images, list_images
 from .scene import colmap as colmap_io
 
 MATCHERS = ("auto", "exhaustive", "sequential")
-# SIFT features per image: enough for 1280x720 frames (about 4-6 k keypoints at COLMAP's settings) while
-# keeping matching, which is quadratic in it, quick on a laptop CPU. COLMAP's default is 8192.
-MAX_FEATURES = 4096
+# SIFT features per image (COLMAP's default is 8192). Matching is quadratic in it and bundle adjustment
+# grows with it: on 41 synthetic 1280x720 frames (5.5 k descriptors a frame at 4096, the cap counting
+# keypoints before their second orientations) 4096 took 130 s on 2 cores and 2048 took 71 s, with camera
+# centres within 0.03 % of the scene radius of the truth either way. Photos with less texture (the beer
+# frames, murky water) stay below the cap and are unaffected.
+MAX_FEATURES = 2048
 
 
 @dataclass

@@ -304,7 +304,9 @@ def test_sfm_on_fog_sample_recovers_true_cameras(tmp_path):
     assert report["matcher"]["pairs"] < 28 * 27 // 2 and report["matcher"]["loop_closure_pairs"] > 0
     assert report["enhance"]["applied"] == ["none"] and report["sift"]["profile"] == "default"
     assert set(report["registered_in_pass"].values()) == {1}
-    assert report["sift"]["max_num_features"] == 4096
+    from pipelines.calibrate import MAX_FEATURES
+
+    assert report["sift"]["max_num_features"] == MAX_FEATURES
 
 
 def test_killed_calibrate_leaves_no_done_manifest_and_reruns(synthetic_radial, tmp_path):
@@ -378,16 +380,21 @@ def test_enhance_auto_registers_murky_views_that_plain_sift_cannot(murky, tmp_pa
     assert np.abs(enhanced - original).mean() > 20.0
     assert not list((auto / "calibrate").rglob(".enhanced"))
 
-    # The same command again gives the same poses and cameras, to the last bit.
-    again = tmp_path / "again"
-    assert invoke("calibrate", murky / "images", "-o", again, "--camera-model", "PINHOLE").exit_code == 0
-    first_model = colmap_io.read_model(auto / "calibrate" / "sparse")
-    second_model = colmap_io.read_model(again / "calibrate" / "sparse")
-    poses = {im.name: colmap_io.cam_from_world(im) for im in first_model.images.values()}
-    for image in second_model.images.values():
+    # The same command twice gives the same poses and cameras, to the last bit. Each run is its own
+    # process, as a user's two commands are (COLMAP keeps per-thread random state inside a process).
+    import subprocess
+    import sys
+
+    models = []
+    for run in ("one", "two"):
+        subprocess.run([sys.executable, "-m", "scattercli.main", "-q", "calibrate", str(murky / "images"), "-o",
+                        str(tmp_path / run), "--camera-model", "PINHOLE"], check=True)
+        models.append(colmap_io.read_model(tmp_path / run / "calibrate" / "sparse"))
+    poses = {im.name: colmap_io.cam_from_world(im) for im in models[0].images.values()}
+    assert len(poses) == 20
+    for image in models[1].images.values():
         np.testing.assert_array_equal(colmap_io.cam_from_world(image), poses[image.name])
-    np.testing.assert_array_equal(*(np.array([c.params for c in m.cameras.values()])
-                                    for m in (first_model, second_model)))
+    np.testing.assert_array_equal(*(np.array([c.params for c in m.cameras.values()]) for m in models))
     assert report["determinism"]["reproducible"] is True
 
 
@@ -430,3 +437,24 @@ def test_matcher_auto_sequential_on_numbered_frames_exhaustive_on_unordered(tmp_
     got = {name: centres(work / "calibrate" / "sparse")[renamed[name]] for name in truth}
     assert centre_alignment_error(got, truth, radius) < 0.01
 
+
+
+def test_ctrl_c_cancels_pycolmap_and_leaves_no_stage(synthetic_radial, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    work = tmp_path / "work"
+    proc = subprocess.Popen([sys.executable, "-m", "scattercli.main", "calibrate", str(synthetic_radial["images"]),
+                             "-o", str(work)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 60
+    while time.time() < deadline and not list(work.glob(".calibrate.staging-*/database.db")):
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGINT)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode != 0
+    assert "Traceback" not in stderr.decode()
+    assert not (work / "calibrate").exists()
+    assert not list(work.glob(".calibrate.staging-*")), "the interrupted run left its staging folder"

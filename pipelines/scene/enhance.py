@@ -145,7 +145,10 @@ def apply(rgb: np.ndarray, steps: list[str], gains: list[float] | None = None) -
 
 
 def write_enhanced(plan_: EnhancePlan, source: Path, names: list[str], out: Path, read, progress_step=None) -> None:
-    """Enhanced copies of ``names`` under ``out`` with the same file names (JPEG at quality 98, else lossless)."""
+    """Enhanced copies of ``names`` under ``out`` with the same file names (JPEG at quality 98, else lossless).
+
+    PNGs are written at zlib level 1: they are read once by SIFT and deleted, so speed beats size.
+    """
     import cv2
 
     out.mkdir(parents=True, exist_ok=True)
@@ -153,7 +156,9 @@ def write_enhanced(plan_: EnhancePlan, source: Path, names: list[str], out: Path
         image = apply(read(name), plan_.per_image[name], plan_.wb_gains)
         target = out / name
         target.parent.mkdir(parents=True, exist_ok=True)
-        params = [cv2.IMWRITE_JPEG_QUALITY, 98] if target.suffix.lower() in (".jpg", ".jpeg") else []
+        suffix = target.suffix.lower()
+        params = ([cv2.IMWRITE_JPEG_QUALITY, 98] if suffix in (".jpg", ".jpeg")
+                  else [cv2.IMWRITE_PNG_COMPRESSION, 1] if suffix == ".png" else [])
         if not cv2.imwrite(str(target), np.ascontiguousarray(image[:, :, ::-1]), params):
             raise OSError(f"could not write the enhanced copy of {Path(source) / name}")
         if progress_step is not None:

@@ -23,8 +23,8 @@ from ..options import force_opt, images_arg, output_opt, seed_opt, threads_opt
               help="Enhance the photos for feature extraction only (training sees the originals): white "
                    "balance over the set, CLAHE on lightness, or haze-lines dehazing; auto decides per "
                    "photo from its colour cast and contrast. none: plain pycolmap SIFT.")
-@click.option("--max-features", type=int, default=4096, show_default=True,
-              help="SIFT features per image (COLMAP's default is 8192).")
+@click.option("--max-features", type=int, default=2048, show_default=True,
+              help="SIFT features per image (COLMAP's default is 8192); matching is quadratic in it.")
 @click.option("--second-pass/--no-second-pass", default=True, show_default=True,
               help="Retry images that did not register with permissive SIFT and matching.")
 @click.option("--fast", is_flag=True,
