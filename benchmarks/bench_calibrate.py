@@ -73,7 +73,10 @@ def timed(commands: list[list[str]]) -> tuple[float, float]:
         proc.stderr.close()
         code = os.waitstatus_to_exitcode(status)
         if code != 0:
-            sys.exit(f"bench_calibrate: {' '.join(cmd[:2])} failed ({code}): {stderr.strip().splitlines()[-1:]}")
+            lines = stderr.strip().splitlines()
+            # glog's fatal lines start with "F" and a date, or say "Check failed"; else the last line
+            fatal = [line for line in lines if line[:1] == "F" and line[1:5].isdigit() or "Check failed" in line]
+            sys.exit(f"bench_calibrate: {' '.join(cmd[:4])} failed ({code}): {(fatal or lines[-1:] or [''])[-1]}")
         peak_kb = max(peak_kb, usage.ru_maxrss)
     return time.perf_counter() - t0, peak_kb / 1024
 

@@ -125,8 +125,8 @@ def _validate(cfg: CalibrateConfig) -> None:
 # different image ids, hence different pair order, initial pair and poses. An ordering pass inserts every
 # image first, single-threaded in name order, at a 32-pixel size with one feature (a fraction of a
 # second), and clears those features; the real extraction then fills the existing rows with whatever
-# thread count. Every RANSAC and mapper seed is set from --seed, and bundle adjustment runs on one
-# thread unless --fast (Ceres' multi-threaded reductions are not bit-reproducible).
+# thread count. Every RANSAC and mapper seed is set from --seed, as is each worker thread's generator,
+# and the mapper, bundle adjustment included, runs on one thread unless --fast.
 
 SEQUENCE_WINDOW = 10      # sequential matching: each frame with the next 10 (COLMAP's default overlap)
 LOOP_PAIRS_PER_IMAGE = 5  # loop closure: each frame with its 5 most similar frames beyond the window
@@ -237,7 +237,7 @@ def _run_sfm(cfg: CalibrateConfig, names: list[str], ctx: StageContext) -> dict:
         report["second_pass"] = f"tried {len(missing_first)} image(s), registered {added}"
     report["determinism"] = {
         "seed": cfg.seed, "image_ids": "name order",
-        "bundle_adjustment_threads": "all (--fast)" if cfg.fast else 1,
+        "mapper_threads": "all (--fast)" if cfg.fast else 1,
         "reproducible": not cfg.fast and not use_cuda,
     }
 
@@ -322,33 +322,32 @@ def _insert_in_order(cfg: CalibrateConfig, names: list[str], image_dir: Path, da
         raise UserError(f"feature extraction read {len(ids)} of {len(names)} images", cfg.images)
 
 
+def _chunks(items: list, parts: int, minimum: int) -> list[list]:
+    size = max(minimum, -(-len(items) // parts))
+    return [items[i : i + size] for i in range(0, len(items), size)]
+
+
+# Progress comes from calling pycolmap on chunks, never from reading the database while it writes:
+# COLMAP aborts the process ("SQLite error: database is locked") when a reader holds the file as it
+# commits. Six to twelve calls cost about 1 s over one (71 beer frames: 15.9 s against 14.9-15.7 s).
+
+
 def _extract(cfg: CalibrateConfig, names: list[str], image_dir: Path, database: Path, extraction, device,
              label: str) -> None:
-    """SIFT into the existing image rows in one call (the bar counts the images that have keypoints)."""
+    """SIFT into the existing image rows, a few chunks of images per call so that the bar moves."""
     import pycolmap
-
-    with _open_db(database) as db:
-        ids = [im.image_id for im in db.read_all_images() if im.name in set(names)]
-
-    def done() -> int:
-        with _open_db(database) as db:
-            return sum(bool(db.exists_keypoints(i)) for i in ids)
 
     with progress() as bar:
         task = bar.add_task(label, total=len(names))
-
-        def poll() -> None:
-            try:
-                bar.update(task, completed=done())
-            except Exception:  # the writer holds the lock; try again next tick
-                pass
-
-        _in_thread(lambda token: pycolmap.extract_features(
-            database, image_dir, image_names=names, camera_mode=_camera_mode(cfg),
-            reader_options=_reader_options(cfg), extraction_options=extraction, device=device,
-            cancellation_token=token), poll, interval=0.5)
-        missing = len(names) - done()
-        bar.update(task, completed=len(names) - missing)
+        for part in _chunks(names, 6, 8):
+            _in_thread(lambda token, part=part: pycolmap.extract_features(
+                database, image_dir, image_names=part, camera_mode=_camera_mode(cfg),
+                reader_options=_reader_options(cfg), extraction_options=extraction, device=device,
+                cancellation_token=token))
+            bar.advance(task, len(part))
+    with _open_db(database) as db:
+        wanted = set(names)
+        missing = sum(1 for im in db.read_all_images() if im.name in wanted and not db.exists_keypoints(im.image_id))
     if missing:
         raise UserError(f"feature extraction failed on {missing} of {len(names)} image(s)", cfg.images)
 
@@ -424,28 +423,16 @@ def _match(database: Path, names: list[str], pairs: list[tuple[str, str]], match
     import pycolmap
 
     pairs_file = staging / ".pairs.txt"
-    pairs_file.write_text("".join(f"{a} {b}\n" for a, b in pairs))
-    pairing = pycolmap.ImportedPairingOptions()
-    pairing.match_list_path = pairs_file
-    with _open_db(database) as db:
-        already = db.num_matched_image_pairs()
-    total = len(pairs)
     with progress() as bar:
-        task = bar.add_task(label, total=total)
-
-        def poll() -> None:
-            try:
-                with _open_db(database) as db:
-                    done = db.num_matched_image_pairs() - already
-                bar.update(task, completed=min(max(done, 0), total))
-            except Exception:  # the writer holds the lock; try again next tick
-                pass
-
-        _in_thread(lambda token: pycolmap.match_image_pairs(
-            database, matching_options=matching, pairing_options=pairing,
-            verification_options=verification,
-            device=device, cancellation_token=token), poll, seed=seed)
-        bar.update(task, completed=total)
+        task = bar.add_task(label, total=len(pairs))
+        for part in _chunks(pairs, 12, 64):
+            pairs_file.write_text("".join(f"{a} {b}\n" for a, b in part))
+            pairing = pycolmap.ImportedPairingOptions()
+            pairing.match_list_path = pairs_file
+            _in_thread(lambda token, pairing=pairing: pycolmap.match_image_pairs(
+                database, matching_options=matching, pairing_options=pairing, verification_options=verification,
+                device=device, cancellation_token=token), seed=seed)
+            bar.advance(task, len(part))
     pairs_file.unlink()
 
 
@@ -459,7 +446,11 @@ def _mapping_options(cfg: CalibrateConfig, device, permissive: bool = False):
     options.num_threads = cfg.num_threads
     options.ba_use_gpu = device == pycolmap.Device.cuda
     if not cfg.fast:
-        options.ba_min_num_residuals_for_cpu_multi_threading = 2**31 - 1  # one-thread BA: bit-reproducible
+        # One thread for the whole mapper: with more, about one run in six of the same database ended in
+        # another model (a murky 20-view scene, six runs), and Ceres' threaded reductions are not bit-exact.
+        options.num_threads = 1
+        options.mapper.num_threads = 1
+        options.ba_min_num_residuals_for_cpu_multi_threading = 2**31 - 1
     if permissive:
         options.min_num_matches = 10
         options.mapper.abs_pose_min_num_inliers = 15
@@ -484,7 +475,7 @@ def _map(cfg: CalibrateConfig, database: Path, out: Path, n_images: int, device,
             lambda token: pycolmap.incremental_mapping(
                 database, cfg.images, out, options=options, input_path=str(input_path or ""),
                 next_image_callback=next_image, cancellation_token=token),
-            lambda: bar.update(task, completed=min(registered["n"], n_images)), seed=cfg.seed)
+            lambda: bar.update(task, completed=min(registered["n"], n_images)), seed=cfg.seed, cancellable=True)
         bar.update(task, completed=n_images)
     return models or {}
 
@@ -551,35 +542,49 @@ def _open_db(database: Path):
     return pycolmap.Database.open(str(database))
 
 
-def _in_thread(call, poll=None, interval: float = 0.25, seed: int = 0):
+def _in_thread(call, poll=None, interval: float = 0.25, seed: int = 0, cancellable: bool = False):
     """Run a GIL-releasing pycolmap call in a worker thread; the main thread polls for progress.
 
-    ``call(token)`` gets a pycolmap CancellationToken: on Ctrl-C the token is cancelled, the worker is
-    given a moment to stop, and KeyboardInterrupt propagates (the stage's staging folder is discarded).
+    ``call(token)`` gets a pycolmap CancellationToken: on Ctrl-C the token is cancelled (``cancellable``
+    calls only), the worker is waited for, and KeyboardInterrupt propagates (the stage's staging folder
+    is discarded).
     COLMAP's random generator is per thread, so the worker seeds its own with ``seed``.
     """
     import pycolmap
 
     token = pycolmap.CancellationToken()
     result: dict = {}
+    began = threading.Event()
 
     def target() -> None:
+        began.set()
         try:
             pycolmap.set_random_seed(seed)
             result["value"] = call(token)
         except BaseException as exc:  # re-raised in the caller's thread
             result["error"] = exc
 
-    worker = threading.Thread(target=target, daemon=True)
-    worker.start()
+    # Not a daemon: Python ends daemon threads at exit in the middle of their C++ frames, which aborts
+    # the process; an ordinary thread is waited for.
+    worker = threading.Thread(target=target, name="pycolmap", daemon=False)
     try:
+        worker.start()  # a Ctrl-C can land inside start(), after the thread exists
         while worker.is_alive():
             worker.join(interval)
             if poll is not None:
                 poll()
     except KeyboardInterrupt:
-        token.cancel()
-        worker.join(10.0)
+        # Wait for pycolmap to wind down before the stage deletes its staging folder. Cancelling
+        # feature extraction aborts the process (pycolmap 4.2), so only mapping, which can take
+        # minutes, is cancelled; extraction and matching run in short chunks.
+        if cancellable:
+            token.cancel()
+        began.wait(2.0)
+        while worker.is_alive():
+            try:
+                worker.join(0.5)
+            except KeyboardInterrupt:
+                pass
         raise
     if "error" in result:
         raise result["error"]

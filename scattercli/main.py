@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 import click
@@ -34,7 +35,12 @@ class ScatterGroup(click.Group):
             if ctx.obj and ctx.obj.get("debug"):
                 raise
             console.print("[red]interrupted[/red]")
-            sys.exit(130)
+            # The stage has already discarded its staging folder. Skip interpreter shutdown: pycolmap
+            # reacts to Ctrl-C in its own threads, and Python's ending of a thread still inside C++ at
+            # shutdown aborts the process with a stack dump.
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(130)
         except (click.exceptions.ClickException, click.exceptions.Exit, click.exceptions.Abort, SystemExit):
             raise
         except Exception as exc:  # a bug: still one line unless --debug

@@ -309,23 +309,29 @@ def test_sfm_on_fog_sample_recovers_true_cameras(tmp_path):
     assert report["sift"]["max_num_features"] == MAX_FEATURES
 
 
-def test_killed_calibrate_leaves_no_done_manifest_and_reruns(synthetic_radial, tmp_path):
+def _signal_calibrate(images: Path, work: Path, sig: int):
+    """Start calibrate in a subprocess, send ``sig`` once SIFT has begun writing its staging database."""
     import os
-    import signal
     import subprocess
     import sys
     import time
 
-    work = tmp_path / "work"
-    proc = subprocess.Popen([sys.executable, "-m", "scattercli.main", "calibrate", str(synthetic_radial["images"]),
-                             "-o", str(work)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen([sys.executable, "-m", "scattercli.main", "calibrate", str(images), "-o", str(work)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 60
-    # Wait until SIFT has written its database inside the staging folder, then kill without warning.
     while time.time() < deadline and not list(work.glob(".calibrate.staging-*/database.db")):
-        time.sleep(0.05)
+        time.sleep(0.02)
     assert list(work.glob(".calibrate.staging-*")), "calibrate never started writing"
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    os.kill(proc.pid, sig)
+    _, stderr = proc.communicate(timeout=60)
+    return proc.returncode, stderr.decode(errors="replace")
+
+
+def test_killed_calibrate_leaves_no_done_manifest_and_reruns(synthetic_radial, tmp_path):
+    import signal
+
+    work = tmp_path / "work"
+    _signal_calibrate(synthetic_radial["images"], work, signal.SIGKILL)  # no warning, no clean-up
     assert not (work / "calibrate" / "manifest.json").exists()
     result = invoke("calibrate", synthetic_radial["images"], "-o", work)
     assert result.exit_code == 0, result.output
@@ -349,14 +355,22 @@ def murky(tmp_path_factory) -> Path:
 
 
 def test_enhance_auto_registers_murky_views_that_plain_sift_cannot(murky, tmp_path):
-    plain, auto = tmp_path / "plain", tmp_path / "auto"
+    import subprocess
+    import sys
+
+    plain = tmp_path / "plain"
     # Plain pycolmap: no enhancement, default SIFT, one pass.
     invoke("calibrate", murky / "images", "-o", plain, "--enhance", "none", "--no-second-pass", "--min-registered",
            "0.01")
     plain_report = plain / "calibrate" / "report.json"
     plain_registered = json.loads(plain_report.read_text())["registered"] if plain_report.exists() else 0
-    result = invoke("calibrate", murky / "images", "-o", auto, "--camera-model", "PINHOLE")
-    assert result.exit_code == 0, result.output
+    # The default (--enhance auto), twice, each run its own process as a user's two commands are (COLMAP
+    # keeps per-thread random state inside a process, so only separate processes repeat exactly).
+    runs = [tmp_path / "one", tmp_path / "two"]
+    for work in runs:
+        subprocess.run([sys.executable, "-m", "scattercli.main", "-q", "calibrate", str(murky / "images"), "-o",
+                        str(work), "--camera-model", "PINHOLE"], check=True)
+    auto = runs[0]
     report = json.loads((auto / "calibrate" / "report.json").read_text())
     assert report["registered"] > plain_registered
     assert report["registered"] == report["total"] == 20
@@ -379,19 +393,9 @@ def test_enhance_auto_registers_murky_views_that_plain_sift_cannot(murky, tmp_pa
     assert np.abs(undistorted - original).mean() < 1.0
     assert np.abs(enhanced - original).mean() > 20.0
     assert not list((auto / "calibrate").rglob(".enhanced"))
-
-    # The same command twice gives the same poses and cameras, to the last bit. Each run is its own
-    # process, as a user's two commands are (COLMAP keeps per-thread random state inside a process).
-    import subprocess
-    import sys
-
-    models = []
-    for run in ("one", "two"):
-        subprocess.run([sys.executable, "-m", "scattercli.main", "-q", "calibrate", str(murky / "images"), "-o",
-                        str(tmp_path / run), "--camera-model", "PINHOLE"], check=True)
-        models.append(colmap_io.read_model(tmp_path / run / "calibrate" / "sparse"))
+    # Same photos, same command: the same poses and cameras, to the last bit.
+    models = [colmap_io.read_model(work / "calibrate" / "sparse") for work in runs]
     poses = {im.name: colmap_io.cam_from_world(im) for im in models[0].images.values()}
-    assert len(poses) == 20
     for image in models[1].images.values():
         np.testing.assert_array_equal(colmap_io.cam_from_world(image), poses[image.name])
     np.testing.assert_array_equal(*(np.array([c.params for c in m.cameras.values()]) for m in models))
@@ -440,21 +444,11 @@ def test_matcher_auto_sequential_on_numbered_frames_exhaustive_on_unordered(tmp_
 
 
 def test_ctrl_c_cancels_pycolmap_and_leaves_no_stage(synthetic_radial, tmp_path):
-    import os
     import signal
-    import subprocess
-    import sys
-    import time
 
     work = tmp_path / "work"
-    proc = subprocess.Popen([sys.executable, "-m", "scattercli.main", "calibrate", str(synthetic_radial["images"]),
-                             "-o", str(work)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    deadline = time.time() + 60
-    while time.time() < deadline and not list(work.glob(".calibrate.staging-*/database.db")):
-        time.sleep(0.02)
-    os.kill(proc.pid, signal.SIGINT)
-    _, stderr = proc.communicate(timeout=60)
-    assert proc.returncode != 0
-    assert "Traceback" not in stderr.decode()
+    code, stderr = _signal_calibrate(synthetic_radial["images"], work, signal.SIGINT)
+    assert code == 130 and "interrupted" in stderr
+    assert "Traceback" not in stderr
     assert not (work / "calibrate").exists()
     assert not list(work.glob(".calibrate.staging-*")), "the interrupted run left its staging folder"
