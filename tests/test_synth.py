@@ -34,6 +34,23 @@ def tree_hashes(root: Path) -> dict[str, str]:
     return {str(p.relative_to(root)): sha256_file(p) for p in sorted(root.rglob("*")) if p.is_file()}
 
 
+def assert_same_numbers(a: Path, b: Path) -> None:
+    """The two text files have the same tokens, numbers equal to a relative 1e-12."""
+    import re
+
+    split = re.compile(r"[\s,:\[\]{}\"]+")
+    ta, tb = split.split(a.read_text()), split.split(b.read_text())
+    assert len(ta) == len(tb), a.name
+    for x, y in zip(ta, tb):
+        if x == y:
+            continue
+        try:
+            fx, fy = float(x), float(y)
+        except ValueError:
+            raise AssertionError(f"{a.name}: {x!r} != {y!r}") from None
+        assert abs(fx - fy) <= 1e-12 * max(1.0, abs(fx), abs(fy)), f"{a.name}: {x} != {y}"
+
+
 @pytest.fixture(scope="module")
 def fog_no_sun(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("synth") / "fog"
@@ -381,5 +398,15 @@ def test_sample_data_is_what_the_readme_commands_make(tmp_path: Path, name: str,
 
     result = CliRunner().invoke(cli, ["-q", *args], obj={})
     assert result.exit_code == 0, result.output
-    assert tree_hashes(tmp_path / "sample_data" / name) == {k: v for k, v in tree_hashes(scene).items()}
+    made, shipped = tree_hashes(tmp_path / "sample_data" / name), tree_hashes(scene)
+    assert sorted(made) == sorted(shipped)
+    # Pixels and arrays byte for byte. The text of the COLMAP model and metadata.json holds float64 math
+    # printed to 17 digits, whose last bit differs between CPUs (the shipped files were made on an Intel
+    # Xeon; an AMD EPYC prints e.g. 0.4838097293908784 for 0.4838097293908783): same words, same numbers
+    # to 1e-12.
+    for rel in made:
+        if rel.endswith((".txt", ".json")):
+            assert_same_numbers(tmp_path / "sample_data" / name / rel, scene / rel)
+        else:
+            assert made[rel] == shipped[rel], rel
     assert len(meta["test_images"]) >= 3 and set(meta["gt_depth_transmission_images"]) == set(meta["test_images"])
