@@ -6,7 +6,7 @@ Goal: the same images registered, and no slower than the COLMAP CLI.
 ``--sequence``: instead, video-like sequences, our defaults against the previous defaults side by side:
 
 - the 71 beer frames (540x960, a hand-held orbit): ``calibrate`` as it is now (``--matcher auto`` picks
-  sequential matching with loop closure, 4096 features, one-thread bundle adjustment) against the previous
+  sequential matching with loop closure, 2048 features, a one-thread mapper) against the previous
   release's defaults, reproduced with flags (``--matcher exhaustive --max-features 8192 --enhance none
   --no-second-pass --fast``). Goal: all 71 registered in at most half the time.
 - a synthetic underwater sequence rendered by ``synth`` (41 frames at 1280x720 along a 140-degree path,
@@ -95,11 +95,8 @@ def _centre_errors(work: Path, truth_model: Path) -> dict:
 
     truth = colmap_io.camera_centers(colmap_io.read_model(truth_model))
     got = colmap_io.camera_centers(colmap_io.read_model(work / "calibrate" / "sparse"))
-    names = sorted(set(truth) & set(got))
-    A, B = np.array([got[n] for n in names]), np.array([truth[n] for n in names])
-    s, R, t = colmap_io.umeyama_similarity(A, B)
     radius = colmap_io.scene_normalization(np.array(list(truth.values())))["radius"]
-    err = np.linalg.norm((s * (R @ A.T)).T + t - B, axis=1) / radius
+    err = colmap_io.centre_alignment_errors(got, truth, radius)
     return {"max_pct": round(100 * float(err.max()), 4), "rms_pct": round(100 * float(np.sqrt((err**2).mean())), 4)}
 
 

@@ -16,6 +16,7 @@ poses to the last bit on the CPU (see the note under "SfM" below); report.json r
 
 from __future__ import annotations
 
+import functools
 import shutil
 import threading
 from dataclasses import dataclass
@@ -48,7 +49,7 @@ class CalibrateConfig:
     enhance: str = "auto"  # feature extraction only: auto | none | wb | clahe | dehaze
     max_features: int = MAX_FEATURES
     second_pass: bool = True  # retry the images that did not register with permissive settings
-    fast: bool = False  # multi-threaded bundle adjustment: faster, poses no longer bit-reproducible
+    fast: bool = False  # the mapper on every core: faster, poses no longer bit-reproducible
     camera_model: str = "SIMPLE_RADIAL"
     single_camera: bool = True
     max_image_size: int = 1600
@@ -182,8 +183,10 @@ def _run_sfm(cfg: CalibrateConfig, names: list[str], ctx: StageContext) -> dict:
         _extract(cfg, names, feature_dir, database, extraction, device, "extract features")
     with ctx.timed("match"):
         matching = _match_options(cfg, device, guided=profile != "default")
-        choice = _choose_matcher(cfg, names, database)
-        pairs = _pairs(choice, names, database, cfg.seed)
+        # The bag-of-words similarity serves both the auto choice and the loop closures: computed once, if at all.
+        similarity = functools.cache(lambda: _similarity(names, database, cfg.seed))
+        choice = _choose_matcher(cfg, names, similarity)
+        pairs = _pairs(choice, names, similarity)
         _match(database, names, pairs, matching, device, ctx.staging, f"match ({choice['used']})",
                _verification_options(cfg), cfg.seed)
         choice["pairs"] = len(pairs)
@@ -372,7 +375,7 @@ def _verification_options(cfg: CalibrateConfig, permissive: bool = False):
     return verification
 
 
-def _choose_matcher(cfg: CalibrateConfig, names: list[str], database: Path) -> dict:
+def _choose_matcher(cfg: CalibrateConfig, names: list[str], similarity) -> dict:
     """exhaustive or sequential, and why (auto: a numeric run of names or neighbours far more alike)."""
     from .scene import sequence
 
@@ -384,8 +387,7 @@ def _choose_matcher(cfg: CalibrateConfig, names: list[str], database: Path) -> d
     if sequence.numeric_run(names):
         return {"requested": "auto", "used": "sequential",
                 "reason": f"names form a numeric run ({sequence.describe_names(names)})"}
-    similarity = _similarity(names, database, cfg.seed)
-    ordered, ratio = sequence.looks_sequential(similarity, SEQUENCE_WINDOW)
+    ordered, ratio = sequence.looks_sequential(similarity(), SEQUENCE_WINDOW)
     if ordered:
         return {"requested": "auto", "used": "sequential", "neighbour_ratio": round(ratio, 3),
                 "reason": f"consecutive images are {ratio:.1f}x more alike than distant ones "
@@ -404,7 +406,7 @@ def _similarity(names: list[str], database: Path, seed: int) -> np.ndarray:
     return sequence.similarity_matrix(descriptors, seed=seed)
 
 
-def _pairs(choice: dict, names: list[str], database: Path, seed: int) -> list[tuple[str, str]]:
+def _pairs(choice: dict, names: list[str], similarity) -> list[tuple[str, str]]:
     """The image pairs to match: all of them, or the sequence window plus retrieved loop closures."""
     from .scene import sequence
 
@@ -412,7 +414,7 @@ def _pairs(choice: dict, names: list[str], database: Path, seed: int) -> list[tu
     if choice["used"] == "exhaustive":
         return [(names[i], names[j]) for i in range(n) for j in range(i + 1, n)]
     window = sequence.sequential_pairs(n, SEQUENCE_WINDOW)
-    loops = sequence.loop_pairs(_similarity(names, database, seed), LOOP_PAIRS_PER_IMAGE, SEQUENCE_WINDOW + 1)
+    loops = sequence.loop_pairs(similarity(), LOOP_PAIRS_PER_IMAGE, SEQUENCE_WINDOW + 1)
     choice.update(window=SEQUENCE_WINDOW, loop_closure_pairs=len(loops - window))
     return [(names[i], names[j]) for i, j in sorted(window | loops)]
 

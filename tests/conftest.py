@@ -64,20 +64,10 @@ def synthetic_radial(tmp_path_factory) -> dict[str, Path]:
     return make_synthetic(tmp_path_factory.mktemp("synthetic_radial"), pinhole=False, seed=2)
 
 
-def centre_alignment_errors(est: dict[str, np.ndarray], ref: dict[str, np.ndarray], radius: float) -> np.ndarray:
-    """Per-camera centre errors after a similarity alignment (Umeyama), as fractions of ``radius``."""
-    from pipelines.scene.colmap import umeyama_similarity
-
-    names = sorted(set(est) & set(ref))
-    A = np.array([est[n] for n in names])
-    B = np.array([ref[n] for n in names])
-    s, R, t = umeyama_similarity(A, B)
-    err = np.linalg.norm((s * (R @ A.T)).T + t - B, axis=1)
-    return err / radius
-
-
 def centre_alignment_error(est: dict[str, np.ndarray], ref: dict[str, np.ndarray], radius: float) -> float:
     """Max camera-centre error after a similarity alignment, as a fraction of ``radius``."""
+    from pipelines.scene.colmap import centre_alignment_errors
+
     return float(centre_alignment_errors(est, ref, radius).max())
 
 

@@ -12,7 +12,8 @@ from click.testing import CliRunner
 
 from pipelines.scene import colmap as colmap_io
 from scattercli.main import cli
-from tests.conftest import assert_clean_failure, centre_alignment_error, centre_alignment_errors, need_shared
+from pipelines.scene.colmap import centre_alignment_errors
+from tests.conftest import assert_clean_failure, centre_alignment_error, need_shared
 
 
 def invoke(*args: str):

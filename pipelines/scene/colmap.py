@@ -153,3 +153,16 @@ def umeyama_similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndar
     s = float(np.trace(np.diag(S) @ D) / var_s)
     t = mu_d - s * R @ mu_s
     return s, R, t
+
+
+def centre_alignment_errors(est: dict[str, np.ndarray], ref: dict[str, np.ndarray], radius: float) -> np.ndarray:
+    """Per-camera centre errors after a similarity alignment (Umeyama) of ``est`` onto ``ref``, over ``radius``.
+
+    Only the names both have are compared.
+    """
+    names = sorted(set(est) & set(ref))
+    A = np.array([est[n] for n in names])
+    B = np.array([ref[n] for n in names])
+    s, R, t = umeyama_similarity(A, B)
+    err = np.linalg.norm((s * (R @ A.T)).T + t - B, axis=1)
+    return err / radius
