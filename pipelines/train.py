@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import random
 import shutil
 import signal
@@ -44,10 +45,13 @@ import torch
 from . import __version__
 from .common import atomic
 from .common.checkpoint import (
-    global_rng_states, latest_checkpoint, load_checkpoint, prune_checkpoints, save_checkpoint,
+    checkpoint_name, global_rng_states, latest_checkpoint, load_checkpoint, prune_checkpoints, save_checkpoint,
     set_global_rng_states,
 )
-from .common.console import info, progress
+from .common.console import console, info, progress
+from .common.distributed import (
+    DEFAULT_TIMEOUT_S, World, all_reduce_gradients, broadcast_parameters, env_world, init_world,
+)
 from .common.errors import UserError
 from .common.stage import MANIFEST, hash_inputs, read_manifest, require_done
 from .common.stage import comparable_config as stage_comparable_config
@@ -58,13 +62,16 @@ from .model.registry import (
     CONSISTENCY_MODELS, MEDIUM_MODELS, MODELS, RAY_MODELS, GaussianLearningRates, camera_from_view, scene_extent,
 )
 from .model.strategy import DensifyConfig, DensityStrategy
+from .scene.dataset import DEFAULT_IMAGE_CACHE_MB
 from .scene.rays import RaySampler
 
 METRICS = "metrics.jsonl"
 POINT_CLOUD = "point_cloud.ply"
 CKPT_DIR = "ckpts"
 # Beyond the stages' common list: options that change where a run resumes or what it keeps on disk.
-_NOT_COMPARED = frozenset({"resume", "fail_at_step", "keep_checkpoints"})
+# The number of ranks is not in the config at all (a run resumes with any number); the collective timeout
+# and the image cache change how long and in how much memory a run takes, never its numbers.
+_NOT_COMPARED = frozenset({"resume", "fail_at_step", "keep_checkpoints", "dist_timeout", "image_cache_mb"})
 EARLY_STOP_MIN_STEPS = 5000  # early stopping is on by default from this many steps
 
 
@@ -124,6 +131,11 @@ class TrainConfig:
     val_every: int = 500
     keep_checkpoints: int = 3  # newest checkpoints kept on disk (0: all)
     num_threads: int | None = None
+    # Views per optimiser step on each process (the loss is their mean; the global batch is batch_size ×
+    # the number of ranks). 1: one view per step, as 3DGS.
+    batch_size: int = 1
+    dist_timeout: float = DEFAULT_TIMEOUT_S  # seconds a collective waits for the other ranks
+    image_cache_mb: float = DEFAULT_IMAGE_CACHE_MB  # decoded photos kept per process (LazyImages)
     resume: bool = False
     force: bool = False
     fail_at_step: int | None = None  # test hook: the loss is made NaN at this step
@@ -149,6 +161,15 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
     for name in ("max_steps", "checkpoint_every", "log_every", "sh_degree_interval", "downscale"):
         if getattr(cfg, name) < 1:
             raise UserError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(cfg, name)}")
+    if cfg.batch_size < 1:
+        raise UserError(f"--batch-size must be at least 1, got {cfg.batch_size}")
+    if not cfg.dist_timeout > 0:
+        raise UserError(f"--dist-timeout must be positive, got {cfg.dist_timeout}")
+    if cfg.image_cache_mb < 0:
+        raise UserError(f"--image-cache-mb must be ≥ 0, got {cfg.image_cache_mb}")
+    if cfg.model in RAY_MODELS and (cfg.batch_size > 1 or env_world()[1] > 1):
+        raise UserError("--model nerf draws each step's rays across all training views (--ray-batch sets how "
+                        "many); --batch-size and several processes apply to the Gaussian models")
     if cfg.eval_every < 0:
         raise UserError(f"--eval-every must be ≥ 0, got {cfg.eval_every}")
     if not 0 <= cfg.max_sh_degree <= 3:
@@ -157,7 +178,7 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
         raise UserError(f"unknown backend {cfg.backend!r}")
     run_name = cfg.run_name or cfg.model
     if not run_name.replace("-", "").replace("_", "").replace(".", "").isalnum() or run_name.startswith("."):
-        raise UserError(f"--run must be a plain folder name (letters, digits, - _ .), got {run_name!r}")
+        raise UserError(f"--run-name must be a plain folder name (letters, digits, - _ .), got {run_name!r}")
     densify = cfg.densify
     medium = _model_options(cfg.model, cfg.medium, MEDIUM_MODELS, MediumConfig, "has no medium; the medium options")
     consistency = _model_options(cfg.model, cfg.consistency, CONSISTENCY_MODELS, ConsistencyConfig,
@@ -247,15 +268,18 @@ def sh_degree_at(step: int, interval: int, max_degree: int) -> int:
 
 
 class _SigintFlag:
-    """First Ctrl-C asks the loop to checkpoint and stop at the end of the step; a second one aborts."""
+    """First Ctrl-C asks the loop to checkpoint and stop at the end of the step; a second one aborts. A rank
+    of a distributed run treats SIGTERM (what torchrun sends its workers when it is stopped) the same way."""
 
-    def __init__(self):
+    def __init__(self, world: World | None = None):
         self.raised = False
-        self.previous = None
+        self.previous: dict[int, Any] = {}
+        self.signals = [signal.SIGINT] + ([signal.SIGTERM] if world is not None and world.distributed else [])
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():
-            self.previous = signal.signal(signal.SIGINT, self._handle)
+            for sig in self.signals:
+                self.previous[sig] = signal.signal(sig, self._handle)
         return self
 
     def _handle(self, signum, frame):
@@ -264,8 +288,8 @@ class _SigintFlag:
         self.raised = True
 
     def __exit__(self, *exc):
-        if self.previous is not None:
-            signal.signal(signal.SIGINT, self.previous)
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
         return False
 
 
@@ -282,8 +306,9 @@ class _Session:
     # early stopping: best validation loss so far, its step, checks since it last improved
     early: dict[str, Any] = field(default_factory=lambda: {"best": None, "best_step": 0, "bad": 0})
     trained_s: float = 0.0  # training time of the steps before this process took over (resumed runs)
+    checkpoint_batch: dict[str, Any] | None = None  # the ranks and batch of the run a resumed checkpoint ends
 
-    def payload(self, config: dict[str, Any]) -> dict[str, Any]:
+    def payload(self, config: dict[str, Any], distributed: dict[str, Any] | None = None) -> dict[str, Any]:
         return {
             "model_name": self.model.name,
             "model": self.model.state_dict(),
@@ -295,21 +320,34 @@ class _Session:
             "early_stopping": dict(self.early),
             "trained_s": self.trained_s,
             "config": config,
+            "distributed": dict(distributed or {"world_size": 1, "global_batch": 1}),
             "tool_version": __version__,
         }
 
 
 def run(cfg: TrainConfig) -> Path:
     threads = torch.get_num_threads()
+    quiet = console.quiet
     try:
         return _run(cfg)
     finally:  # --num-threads holds for this run only (the process may go on: `run`, tests, notebooks)
         torch.set_num_threads(threads)
+        console.quiet = quiet
 
 
 def _run(cfg: TrainConfig) -> Path:
     cfg = resolve(cfg)
     device = training_device(cfg.backend)  # before anything is written: a bad --backend leaves no trace
+    world = init_world(device.type, cfg.dist_timeout)
+    try:
+        if world.distributed and not world.is_main:
+            console.quiet = True  # rank 0 speaks for the run; the others print only their own failures
+        return _run_ranks(cfg, device, world)
+    finally:
+        world.close()
+
+
+def _run_ranks(cfg: TrainConfig, device: torch.device, world: World) -> Path:
     work = Path(cfg.work)
     calib, seed_dir = work / "calibrate", work / "seed"
     require_done(calib, "calibrate")
@@ -319,11 +357,13 @@ def _run(cfg: TrainConfig) -> Path:
     inputs = hash_inputs({"gaussians_init": init_ply, "sparse": calib / "sparse"})
     config = comparable_config(cfg)
 
+    # Every rank reads the run folder and takes the same decision; only rank 0 then changes it.
     previous = read_manifest(run_dir)
     if run_dir.exists() and previous is None and any(run_dir.iterdir()):
         raise UserError(f"exists but is not a scatter-recon train run (no {MANIFEST}); move it away or pick "
-                        "another --run", run_dir)
+                        "another --run-name", run_dir)
     same = previous is not None and previous.get("inputs") == inputs and previous.get("config") == config
+    clear = cfg.force
     if previous is not None and not cfg.force:
         if previous.get("status") == "done":
             if same:
@@ -334,28 +374,37 @@ def _run(cfg: TrainConfig) -> Path:
                 raise UserError(f"the finished run here has other inputs or config ({_diff(previous, inputs, config)}); "
                                 "--force starts it over", run_dir)
             info("[yellow]train[/yellow]: inputs or config changed, re-running from scratch")
-            _clear(run_dir)
+            clear = True
         elif not cfg.resume:
             raise UserError(f"an unfinished training run is here (status {previous.get('status')!r}); pass --resume "
                             "to continue it or --force to start over", run_dir)
         elif not same:
             raise UserError(f"cannot resume: inputs or config differ from the run here "
                             f"({_diff(previous, inputs, config)}); --force starts over", run_dir)
-    elif cfg.force:
-        _clear(run_dir)
 
     ckpt_dir = run_dir / CKPT_DIR
-    resume_from = latest_checkpoint(ckpt_dir) if cfg.resume and not cfg.force else None
-    if cfg.resume and resume_from is None and previous is not None and not cfg.force:
+    resume_from = latest_checkpoint(ckpt_dir) if cfg.resume and not clear else None
+    if cfg.resume and resume_from is None and previous is not None and not clear:
         info("train: no checkpoint yet in the unfinished run, starting from step 0")
-        _clear(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+        clear = True
+    # rank 0's checkpoint for all (a rank on another node must see the same work folder)
+    resume_step = world.broadcast_int(int(resume_from.name[5:14]) if resume_from else -1, "start of the run")
+    if resume_step >= 0 and not world.is_main:
+        resume_from = ckpt_dir / checkpoint_name(resume_step)
+        if not resume_from.is_file():
+            raise UserError(f"rank {world.rank} cannot see rank 0's checkpoint: every node needs the same work "
+                            "folder (a shared file system)", resume_from)
     started = time.strftime("%Y-%m-%dT%H:%M:%S")
     record = {
         "format_version": 1, "stage": "train", "status": "running", "tool_version": __version__,
         "started": started, "inputs": inputs, "config": config, "outputs": {},
     }
-    atomic.write_json(run_dir / MANIFEST, record)
+    if world.is_main:
+        if clear:
+            _clear(run_dir)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        atomic.write_json(run_dir / MANIFEST, record)
+    world.barrier("the run folder")
 
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
@@ -363,15 +412,16 @@ def _run(cfg: TrainConfig) -> Path:
     from .io.ply import read_gaussian_ply
     from .scene.dataset import load_dataset
 
-    dataset = load_dataset(calib, downscale=cfg.downscale)
+    dataset = load_dataset(calib, downscale=cfg.downscale, image_cache_mb=cfg.image_cache_mb)
     train_idx, test_idx = dataset.split("train"), dataset.split("test")
     val_idx = validation_views(train_idx, cfg.val_views) if cfg.patience else []
     if val_idx and len(train_idx) <= len(val_idx):
-        _write_status(run_dir, record, "failed", error="too few views for validation")
+        if world.is_main:
+            _write_status(run_dir, record, "failed", error="too few views for validation")
         raise UserError(f"early stopping holds out {len(val_idx)} training views but there are only "
                         f"{len(train_idx)}; lower --val-views or pass --patience 0", calib)
     train_idx = [i for i in train_idx if i not in val_idx]
-    images = [torch.from_numpy(np.ascontiguousarray(im)).to(device) for im in dataset.images]
+    images = DeviceImages(dataset.images, device)
     cameras = [camera_from_view(v, device) for v in dataset.views]
     model = MODELS[cfg.model](read_gaussian_ply(init_ply), dataset, cfg).to(device)
     model.attach(dataset, train_idx)
@@ -380,14 +430,30 @@ def _run(cfg: TrainConfig) -> Path:
     start_step = 0
     if resume_from is not None:
         start_step = _restore(session, cfg, resume_from, config)
-        _truncate_metrics(run_dir / METRICS, start_step)
+        if world.is_main:
+            _truncate_metrics(run_dir / METRICS, start_step)
         info(f"train: resumed from {resume_from.name} (step {start_step})")
-    else:
+    elif world.is_main:
         (run_dir / METRICS).unlink(missing_ok=True)
+    # every rank starts from rank 0's numbers (as DDP does), whatever a rank's device made of the start
+    broadcast_parameters(world, _parameters(session.optimizer))
+    global_batch = cfg.batch_size * world.size
+    distributed = {"world_size": world.size, "backend": world.backend or "none", "batch_size": cfg.batch_size,
+                   "global_batch": global_batch}
+    record["distributed"] = distributed
+    before = session.checkpoint_batch
+    if before and (before.get("world_size"), before.get("global_batch")) != (world.size, global_batch):
+        info(f"train: the checkpoint's run took {before.get('global_batch')} views per step on "
+             f"{before.get('world_size')} process(es); from step {start_step + 1} on it takes {global_batch} on "
+             f"{world.size}")
 
     val_text = f" / {len(val_idx)} validation (patience {cfg.patience})" if val_idx else ""
+    batch_text = ""
+    if global_batch > 1:
+        batch_text = (f", {global_batch} views per step" + (f" ({world.size} ranks × {cfg.batch_size}, "
+                      f"{world.backend})" if world.distributed else ""))
     info(f"train: {cfg.model} on {device.type}, {_size_text(model)}, {len(train_idx)} train / "
-         f"{len(test_idx)} test{val_text} views ({dataset.views[0].width}×{dataset.views[0].height}), "
+         f"{len(test_idx)} test{val_text} views ({dataset.views[0].width}×{dataset.views[0].height}){batch_text}, "
          f"steps {start_step + 1}..{cfg.max_steps}, seed {cfg.seed}")
     t0 = time.perf_counter()
     trained_before = session.trained_s
@@ -400,26 +466,35 @@ def _run(cfg: TrainConfig) -> Path:
     clock_from = {start_step + 1}
     if cfg.densify.enabled and start_step + 1 < cfg.densify.refine_stop < cfg.max_steps:
         clock_from.add(cfg.densify.refine_stop)
-    with open(run_dir / METRICS, "a", encoding="utf-8") as metrics_file, _SigintFlag() as sigint, \
+    kill_at = _test_kill_step(world)
+    metrics_path = run_dir / METRICS if world.is_main else Path(os.devnull)
+    with open(metrics_path, "a", encoding="utf-8") as metrics_file, _SigintFlag(world) as sigint, \
             progress() as bar:
         task = bar.add_task(f"train {cfg.run_name}", total=cfg.max_steps, completed=start_step, stats="")
         stopped_at = None
         for step in range(start_step + 1, cfg.max_steps + 1):
-            loss_value, train_psnr, extra = _train_step(cfg, session, step, images, cameras)
+            if step == kill_at:
+                os.kill(os.getpid(), signal.SIGKILL)
+            loss_value, train_psnr, extra = _train_step(cfg, session, step, images, cameras, world)
             if not math.isfinite(loss_value) or not _finite_params(session.optimizer):
                 what = "loss" if not math.isfinite(loss_value) else "parameters"
                 good = f"last good checkpoint {last_ckpt}" if last_ckpt else "no checkpoint was written yet"
-                _write_status(run_dir, record, "failed", error=f"non-finite {what} at step {step}")
+                if world.is_main:
+                    _write_status(run_dir, record, "failed", error=f"non-finite {what} at step {step}")
                 raise UserError(f"training diverged: non-finite {what} at step {step}; {good} "
                                 "(lower the learning rates, then --resume or --force)", run_dir)
             validate_now = bool(val_idx) and step % cfg.val_every == 0
             if validate_now:
-                extra["val_loss"] = validation_loss(session.model, cameras, images, val_idx, cfg, step)
+                value = validation_loss(session.model, cameras, images, val_idx, cfg, step) if world.is_main else 0.0
+                extra["val_loss"] = _from_rank0(world, value, "the validation loss")
                 if _early_stop_update(session.early, extra["val_loss"], step, cfg):
                     stopped_at, stopped_by = step, "early_stopping"
             session.trained_s = trained_before + time.perf_counter() - t0
-            if (cfg.max_minutes is not None and stopped_at is None and step < cfg.max_steps
-                    and session.trained_s >= 60 * cfg.max_minutes):
+            out_of_time = (cfg.max_minutes is not None and stopped_at is None and step < cfg.max_steps
+                           and session.trained_s >= 60 * cfg.max_minutes)
+            # the ranks agree on stopping: rank 0's clock, and a Ctrl-C / SIGTERM that any rank has seen
+            out_of_time, interrupted = _agree(world, out_of_time, sigint.raised)
+            if out_of_time:
                 stopped_at, stopped_by = step, "max_minutes"
             if step in clock_from:
                 warm_t = time.perf_counter()
@@ -428,7 +503,7 @@ def _run(cfg: TrainConfig) -> Path:
                           _size_text(session.model))
             last = step == cfg.max_steps or stopped_at is not None
             evaluate_now = cfg.eval_every and step % cfg.eval_every == 0 and not last
-            if step % cfg.log_every == 0 or evaluate_now or validate_now or last:
+            if world.is_main and (step % cfg.log_every == 0 or evaluate_now or validate_now or last):
                 row = {"step": step, "loss": loss_value, "train_psnr": train_psnr,
                        "num_gaussians": session.model.num_gaussians,
                        "sh_degree": sh_degree_at(step, cfg.sh_degree_interval, cfg.max_sh_degree),
@@ -438,12 +513,15 @@ def _run(cfg: TrainConfig) -> Path:
                     final_eval = evaluate(session.model, cameras, images, test_idx, cfg, step)
                     row.update(final_eval)
                 row["elapsed_s"] = round(time.perf_counter() - t0, 3)
-                metrics_file.write(json.dumps(row) + "\n")
+                metrics_file.write(json.dumps(row) + "\\n")
                 metrics_file.flush()
                 bar.update(task, stats=_stats_text(row))
-            if step % cfg.checkpoint_every == 0 or last or sigint.raised:
-                last_ckpt = save_checkpoint(ckpt_dir, step, session.payload(config))
-                prune_checkpoints(ckpt_dir, cfg.keep_checkpoints)
+            if step % cfg.checkpoint_every == 0 or last or interrupted:
+                if world.is_main:
+                    last_ckpt = save_checkpoint(ckpt_dir, step, session.payload(config, distributed))
+                    prune_checkpoints(ckpt_dir, cfg.keep_checkpoints)
+                else:
+                    last_ckpt = ckpt_dir / checkpoint_name(step)
             bar.update(task, completed=step)
             if stopped_by == "early_stopping":
                 info(f"train: early stop at step {step}: validation loss has not improved for {cfg.patience} "
@@ -452,11 +530,15 @@ def _run(cfg: TrainConfig) -> Path:
             if stopped_by == "max_minutes":
                 info(f"train: time budget of {cfg.max_minutes:g} min reached at step {step} of {cfg.max_steps}")
                 break
-            if sigint.raised and step != cfg.max_steps:
-                _write_status(run_dir, record, "interrupted", step=step)
+            if interrupted and step != cfg.max_steps:
+                if world.is_main:
+                    _write_status(run_dir, record, "interrupted", step=step)
                 raise TrainingInterrupted(f"interrupted at step {step}; checkpoint written to {last_ckpt} "
                                           "(continue with --resume)")
 
+    _test_dump_rank_state(world, session)
+    if not world.is_main:
+        return run_dir
     from .io.ply import write_gaussian_ply
 
     ply = session.model.to_ply()
@@ -539,16 +621,24 @@ def _restore(session: _Session, cfg: TrainConfig, path: Path, config: dict[str, 
     session.split_generator.set_state(rng["densify"])
     session.early = dict(data.get("early_stopping", session.early))
     session.trained_s = float(data.get("trained_s", 0.0))
+    session.checkpoint_batch = data.get("distributed")
     return int(data["step"])
 
 
-def _train_step(cfg: TrainConfig, s: _Session, step: int, images, cameras) -> tuple[float, float, dict[str, float]]:
-    """One optimiser update; returns (loss, train PSNR, the logged loss terms and render statistics)."""
+def _train_step(cfg: TrainConfig, s: _Session, step: int, images, cameras,
+                world: World | None = None) -> tuple[float, float, dict[str, float]]:
+    """One optimiser update over the step's views; returns (loss, train PSNR, the logged loss terms and
+    render statistics), each the mean over the step's views on all ranks.
+
+    The step draws ``batch_size × ranks`` views; rank r renders its ``batch_size`` of them, one at a time,
+    each adding the gradient of its loss / (views in the step) (gradient accumulation: one render's graph
+    in memory at a time). The gradients and the density statistics are then summed over the ranks, so every
+    rank takes the same Adam step and the same densify / prune decisions."""
     from .losses import photometric_loss
     from .metrics import mse, psnr
 
+    world = world or World()
     s.scheduler.set_step(step)
-    extra: dict[str, float] = {}
     if s.model.rays_per_step:
         # a batch of rays across the training views; the loss is NeRF's squared error (SSIM needs whole images)
         view_ids, pixels = s.sampler.next()
@@ -556,39 +646,183 @@ def _train_step(cfg: TrainConfig, s: _Session, step: int, images, cameras) -> tu
         render = s.model.train_rays(view_ids, pixels)
         loss = mse(render.rgb, target)
         terms = {name: (1.0, mse(pred, target)) for name, pred in render.aux.items()}
-        camera = None
-    else:
-        index = s.sampler.next()
+        extra: dict[str, float] = {}
+        if terms:
+            extra["loss_photo"] = float(loss.detach())
+        for name, (weight, value) in terms.items():
+            loss = loss + weight * value
+            extra[f"loss_{name}"] = float(value.detach())
+        if cfg.fail_at_step is not None and step == cfg.fail_at_step:
+            loss = loss * float("nan")
+        loss_value = float(loss.detach())
+        if not math.isfinite(loss_value):
+            return loss_value, float("nan"), extra
+        loss.backward()
+        s.optimizer.step()
+        s.optimizer.zero_grad(set_to_none=True)
+        return loss_value, psnr(render.rgb.detach().clamp(0, 1), target), extra
+
+    total = cfg.batch_size * world.size
+    batch = [s.sampler.next() for _ in range(total)]  # the same draw on every rank
+    first = world.rank * cfg.batch_size
+    sh_degree = sh_degree_at(step, cfg.sh_degree_interval, cfg.max_sh_degree)
+    stats = s.strategy is not None and s.strategy.cfg.collects_stats(step)
+    if total > 1:
+        before = [b.clone() for b in s.model.shared_buffers()] if world.distributed else []
+        s.model.begin_batch(total)
+    loss_sum = psnr_sum = 0.0
+    failed = 0
+    sums: dict[str, float] = {}
+    view_stats = []
+    for slot in range(first, first + cfg.batch_size):
+        index = batch[slot]
+        if total > 1:
+            s.model.begin_view(slot)
         camera, target = cameras[index], images[index]
-        render = s.model.render(camera, sh_degree=sh_degree_at(step, cfg.sh_degree_interval, cfg.max_sh_degree),
-                                backend=cfg.backend)
+        render = s.model.render(camera, sh_degree=sh_degree, backend=cfg.backend)
         if s.strategy is not None:
             s.strategy.step_pre_backward(render.means2d)
         loss, _, _ = photometric_loss(render.rgb, target)
+        extra = {}
         if render.transmission is not None:
             extra["mean_transmission"] = float(render.transmission.detach().mean())
         terms = s.model.regularizers(render, index)
-    if terms:
-        extra["loss_photo"] = float(loss.detach())
-    for name, (weight, value) in terms.items():
-        loss = loss + weight * value
-        extra[f"loss_{name}"] = float(value.detach())  # unweighted; the weights are in the manifest
-    if cfg.fail_at_step is not None and step == cfg.fail_at_step:
-        loss = loss * float("nan")
-    loss_value = float(loss.detach())
-    if not math.isfinite(loss_value):
-        return loss_value, float("nan"), extra
-    loss.backward()
-    if s.strategy is not None:
-        s.strategy.step_post_backward(step, render.means2d, render.radii, camera.width, camera.height)
+        if terms:
+            extra["loss_photo"] = float(loss.detach())
+        for name, (weight, value) in terms.items():
+            loss = loss + weight * value
+            extra[f"loss_{name}"] = float(value.detach())  # unweighted; the weights are in the manifest
+        if cfg.fail_at_step is not None and step == cfg.fail_at_step:
+            loss = loss * float("nan")
+        value = float(loss.detach())
+        for key, v in extra.items():
+            sums[key] = sums.get(key, 0.0) + v
+        if not math.isfinite(value):
+            failed += 1
+            continue
+        loss_sum += value
+        (loss / total if total > 1 else loss).backward()
+        if stats:
+            view_stats.append(s.strategy.view_statistics(render.means2d, render.radii, camera.width, camera.height,
+                                                         grad_scale=float(total)))
+        psnr_sum += psnr(render.rgb.detach().clamp(0, 1), target)
+    if total > 1:
+        s.model.end_batch()
+        if before:
+            _merge_buffers(world, before, s.model.shared_buffers(), step)
+    if world.distributed:
+        keys = sorted(sums)
+        summary = torch.tensor([loss_sum, psnr_sum, float(failed), *(sums[k] for k in keys)], dtype=torch.float64,
+                               device=world.device)
+        world.all_reduce_(summary, what=f"the loss of step {step}")
+        loss_sum, psnr_sum, failed = float(summary[0]), float(summary[1]), int(summary[2])
+        sums = dict(zip(keys, summary[3:].tolist()))
+    extra = {k: v / total if total > 1 else v for k, v in sums.items()}
+    if failed:
+        s.optimizer.zero_grad(set_to_none=True)
+        return float("nan"), float("nan"), extra
+    all_reduce_gradients(world, _parameters(s.optimizer))
+    if stats:
+        grad2d, count, radius = view_stats[0]
+        for g, c, r in view_stats[1:]:
+            grad2d, count, radius = grad2d + g, count + c, torch.maximum(radius, r)
+        if world.distributed:
+            n = grad2d.shape[0]
+            summed = world.all_reduce_(torch.cat([grad2d, count]).to(world.device),
+                                       what=f"the density statistics of step {step}").to(grad2d.device)
+            grad2d, count = summed[:n], summed[n:]
+            radius = world.all_reduce_(radius.to(world.device), "max",
+                                       what=f"the density statistics of step {step}").to(grad2d.device)
+        s.strategy.add_statistics(grad2d, count, radius)
     s.optimizer.step()
     s.optimizer.zero_grad(set_to_none=True)
     if s.strategy is not None:
         done = s.strategy.step_post_optimizer(step, s.model.gaussians, s.optimizer, s.split_generator)
+        if done and world.distributed:
+            _check_ranks_agree(world, s, step)
         if s.model.num_gaussians == 0:
             raise UserError(f"density control pruned every Gaussian at step {step} ({done}); "
                             "raise --prune-opacity or use --no-densify")
-    return loss_value, psnr(render.rgb.detach().clamp(0, 1), target), extra
+    return (loss_sum / total if total > 1 else loss_sum), (psnr_sum / total if total > 1 else psnr_sum), extra
+
+
+def _parameters(optimizer: torch.optim.Optimizer) -> list[torch.Tensor]:
+    return [p for group in optimizer.param_groups for p in group["params"]]
+
+
+@torch.no_grad()
+def _check_ranks_agree(world: World, s: _Session, step: int) -> None:
+    """After density control: every rank holds the same number of Gaussians and the same parameters (their
+    sum, compared as min = max over the ranks); anything else would be a bug that silently forks the run."""
+    params = _parameters(s.optimizer)
+    probe = torch.tensor([float(s.model.num_gaussians), *(float(p.double().sum()) for p in params)],
+                         dtype=torch.float64, device=world.device)
+    low = world.all_reduce_(probe.clone(), "min", what=f"the rank check of step {step}")
+    high = world.all_reduce_(probe.clone(), "max", what=f"the rank check of step {step}")
+    if not torch.equal(low, high):
+        raise RuntimeError(f"ranks hold different models after density control at step {step} "
+                           f"({int(low[0])}..{int(high[0])} Gaussians)")
+
+
+@torch.no_grad()
+def _merge_buffers(world: World, before: list[torch.Tensor], after: list[torch.Tensor], step: int) -> None:
+    """Every rank's copy of the model's caches gets the entries any rank changed this step (the ranks render
+    different views, which write different entries; an entry two ranks wrote gets their mean)."""
+    for old, new in zip(before, after):
+        changed = new != old
+        value = torch.where(changed, new, torch.zeros_like(new)).to(torch.float64)
+        packed = torch.stack([value, changed.to(torch.float64)]).to(world.device)
+        world.all_reduce_(packed, what=f"the model caches of step {step}")
+        writers = packed[1].to(new.device)
+        merged = torch.where(writers > 0, (packed[0].to(new.device) / writers.clamp_min(1)).to(new.dtype), new)
+        new.copy_(merged)
+
+
+def _agree(world: World, out_of_time: bool, interrupted: bool) -> tuple[bool, bool]:
+    """(rank 0's out-of-time decision, whether any rank was interrupted), the same on every rank."""
+    if not world.distributed:
+        return out_of_time, interrupted
+    flags = torch.tensor([float(out_of_time and world.is_main), float(interrupted)], device=world.device)
+    world.all_reduce_(flags, "max", what="the end of the step")
+    return bool(flags[0] > 0), bool(flags[1] > 0)
+
+
+def _from_rank0(world: World, value: float, what: str) -> float:
+    if not world.distributed:
+        return value
+    return float(world.broadcast_(torch.tensor([value], dtype=torch.float64, device=world.device), what)[0])
+
+
+class DeviceImages:
+    """The dataset's photos as tensors on the training device, read when a step needs them (the dataset's
+    LazyImages decides what stays in memory)."""
+
+    def __init__(self, images, device: torch.device):
+        self.images, self.device = images, device
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def __getitem__(self, i: int) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(self.images[i])).to(self.device)
+
+
+# ---- test hooks (environment variables, read only by the tests) ----
+def _test_kill_step(world: World) -> int | None:
+    """SCATTER_RECON_TEST_KILL="RANK:STEP": that rank SIGKILLs itself at the start of that step."""
+    spec = os.environ.get("SCATTER_RECON_TEST_KILL")
+    if not spec:
+        return None
+    rank, step = (int(x) for x in spec.split(":"))
+    return step if rank == world.rank else None
+
+
+def _test_dump_rank_state(world: World, s: _Session) -> None:
+    """SCATTER_RECON_TEST_RANK_STATE=DIR: each rank writes its final model to DIR/rank-R.pt."""
+    folder = os.environ.get("SCATTER_RECON_TEST_RANK_STATE")
+    if folder:
+        Path(folder).mkdir(parents=True, exist_ok=True)
+        torch.save(s.model.state_dict(), Path(folder) / f"rank-{world.rank}.pt")
 
 
 def _pixels_of(images: list[torch.Tensor], views: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:

@@ -14,8 +14,26 @@ from pipelines import __version__
 COMMANDS = ("run", "calibrate", "seed", "train", "render", "eval", "bench", "synth", "dehaze")
 
 
+def _echo_error(exc) -> bool:
+    """Whether this process prints a UserError. A rank other than 0 of a distributed run stays silent about
+    errors that every rank meets alike (a bad option, a refused resume: rank 0 says it); it reports only a
+    lost collective, which is its own."""
+    from pipelines.common.distributed import RankLost, env_world
+    from pipelines.common.errors import UserError
+
+    try:
+        rank, size, _ = env_world()
+    except UserError:
+        return True
+    return size == 1 or rank == 0 or isinstance(exc, RankLost)
+
+
 class ScatterGroup(click.Group):
     """Turns library errors into one line and an exit code; ``--debug`` shows the traceback."""
+
+    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+        ctx.meta["scatter.argv"] = list(args)  # the command line as given (train --devices re-launches it)
+        return super().parse_args(ctx, args)
 
     def invoke(self, ctx: click.Context):
         from rich.markup import escape
@@ -28,8 +46,9 @@ class ScatterGroup(click.Group):
         except UserError as exc:
             if ctx.obj and ctx.obj.get("debug"):
                 raise
-            console.quiet = False
-            console.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False, soft_wrap=True)
+            if _echo_error(exc):
+                console.quiet = False
+                console.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False, soft_wrap=True)
             sys.exit(exc.exit_code)
         except KeyboardInterrupt:
             if ctx.obj and ctx.obj.get("debug"):
@@ -47,8 +66,9 @@ class ScatterGroup(click.Group):
             if ctx.obj and ctx.obj.get("debug"):
                 raise
             console.quiet = False
+            rank = os.environ.get("RANK") if os.environ.get("WORLD_SIZE", "1") not in ("", "1") else None
             console.print(
-                f"[red]internal error:[/red] {type(exc).__name__}: {escape(str(exc))} "
+                f"[red]internal error:[/red] {f'rank {rank}: ' if rank else ''}{type(exc).__name__}: {escape(str(exc))} "
                 "(re-run with --debug for the traceback)",
                 soft_wrap=True,
             )

@@ -184,6 +184,9 @@ class FullModel(HybridModel):
         super().__init__(params, extent, lrs, medium, config, init)
         self.consistency = consistency
         self.generator = torch.Generator().manual_seed(int(seed) + 2)  # the terms' own draws, not the loop's
+        self._slot_base: int | None = None  # steps of several views: one draw of ``generator`` per step
+        self._draws = self.generator  # what the terms draw from (a per-slot stream in such steps)
+        self._deferred: list | None = None  # cache writes held back to the end of a several-view step
         self.anchors: _Anchors | None = None
         self.depths: _DepthCache | None = None
         self.cameras: dict[int, Camera] = {}
@@ -196,6 +199,37 @@ class FullModel(HybridModel):
             self.anchors = _Anchors(dataset, train_views, device)
         if cfg.microflake:
             self.depths = _DepthCache(dataset, train_views, cfg.depth_cache_px, device)
+
+    def begin_batch(self, size: int) -> None:
+        # one draw per step from the checkpointed generator, then a stream per slot seeded from it
+        self._slot_base = int(torch.randint(0, 2**62, (1,), generator=self.generator))
+        # every view of the step reads the caches as they were when the step began (whichever rank renders
+        # it); the views' writes land together at end_batch
+        self._deferred = []
+
+    def begin_view(self, slot: int) -> None:
+        self._draws = torch.Generator().manual_seed(self._slot_base + 7919 * int(slot))
+
+    def end_batch(self) -> None:
+        writes, self._deferred = self._deferred or [], None
+        for write in writes:
+            write()
+        self._draws = self.generator
+
+    def shared_buffers(self) -> list[Tensor]:
+        """The caches the terms write per view (haze-line anchors, depths), merged over ranks after a step."""
+        out = []
+        if self.anchors is not None:
+            out.append(self.anchors.values)
+        if self.depths is not None:
+            out += [self.depths.depth, self.depths.cached]
+        return out
+
+    def _write(self, fn) -> None:
+        if self._deferred is None:
+            fn()
+        else:
+            self._deferred.append(fn)
 
     def render(self, camera: Camera, *, sh_degree: int, backend: str = "auto", components: bool = False) -> Render:
         if components:
@@ -237,7 +271,7 @@ class FullModel(HybridModel):
         now = torch.cat([clean_now, med.trans_direct.float(), med.scatter.float()], dim=-1)  # [e, 9]
         batch = torch.arange(len(elems), device=elems.device)
         if len(elems) > self.consistency.hl_batch:
-            batch = torch.randperm(len(elems), generator=self.generator)[:self.consistency.hl_batch].to(elems.device)
+            batch = torch.randperm(len(elems), generator=self._draws)[:self.consistency.hl_batch].to(elems.device)
         rows, current = a.rows[view][batch], a.own[view][batch]  # [B, L]
         b, width = rows.shape
         stored = a.values.index_select(0, rows.clamp_min(0).flatten()).view(b, width, 13)
@@ -245,8 +279,13 @@ class FullModel(HybridModel):
         merged = torch.where(current[..., None], now[batch][:, None, :], stored[..., 3:12])
         loss = haze_line_loss(stored[..., 0:3], merged[..., 0:3], merged[..., 3:6], merged[..., 6:9], valid)
         # refresh the cache after the term is built (the gather above copied what it read)
-        a.values[elems, 3:12] = now.detach()
-        a.values[elems, 12] = 1.0
+        fresh = now.detach()
+
+        def write():
+            a.values[elems, 3:12] = fresh
+            a.values[elems, 12] = 1.0
+
+        self._write(write)
         return loss
 
     def _microflake(self, render: Render, view: int) -> Tensor:
@@ -255,7 +294,7 @@ class FullModel(HybridModel):
         cache, camera = self.depths, self.cameras[view]
         depth = render.depth.detach()[..., 0]
         field = self.medium
-        g = self.generator
+        g = self._draws
         count = self.consistency.mf_points
         h, w = depth.shape
         # uniform pixels and a uniform fraction of the depth there; pixels that hit nothing (no surface to
@@ -273,7 +312,8 @@ class FullModel(HybridModel):
         per_point = MediumPoint(**{f.name: getattr(point, f.name)[:, None] for f in fields(MediumPoint)})
         radiance = field.inscatter(per_point, omega_out)  # [P, V, 3]
         loss = microflake_consistency(radiance, seen)
-        cache.store(view, render.depth)
+        depth_now = render.depth.detach()
+        self._write(lambda: cache.store(view, depth_now))
         return loss
 
     # ---- checkpoints ----

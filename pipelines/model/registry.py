@@ -62,6 +62,17 @@ class Model(Protocol):
     # the loop adds weight · value and logs the value as loss_<name>.
     def regularizers(self, render: Render, view: int) -> dict[str, tuple[float, Tensor]]: ...
     def log_values(self) -> dict[str, Any]: ...  # extra metrics.jsonl fields at a logged step
+    # Steps of more than one view (``--batch-size``, several ranks): ``begin_batch(size)`` once per step on
+    # every rank, then ``begin_view(slot)`` before slot k's render; a model whose terms draw random numbers
+    # takes slot k's draws from a stream that depends only on the step and k, so that the same views give
+    # the same numbers however the batch is split over ranks. Not called for one-view steps.
+    # ``end_batch()`` closes the step; a model whose terms keep per-view caches (``full``) holds their
+    # writes until then, so every view of the step reads them as the step began. ``shared_buffers()`` lists
+    # those caches: after each step the loop merges the rows each rank wrote into every rank's copy.
+    def begin_batch(self, size: int) -> None: ...
+    def begin_view(self, slot: int) -> None: ...
+    def end_batch(self) -> None: ...
+    def shared_buffers(self) -> list[Tensor]: ...
     def artifacts(self) -> dict[str, dict[str, Any]]: ...  # JSON files for the run folder, by name
     # The medium sampled on a regular grid over its box (arrays for medium.npz), None without a medium.
     def medium_grid(self, resolution: int) -> dict[str, np.ndarray] | None: ...
@@ -107,6 +118,18 @@ class ModelHooks:
 
     def regularizers(self, render, view: int) -> dict[str, tuple[float, Tensor]]:
         return {}
+
+    def begin_batch(self, size: int) -> None:
+        pass
+
+    def begin_view(self, slot: int) -> None:
+        pass
+
+    def end_batch(self) -> None:
+        pass
+
+    def shared_buffers(self) -> list[Tensor]:
+        return []
 
     def log_values(self) -> dict[str, Any]:
         return {}

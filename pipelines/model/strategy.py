@@ -144,10 +144,21 @@ class DensityStrategy:
             means2d.retain_grad()
 
     @torch.no_grad()
-    def step_post_backward(self, step: int, means2d: Tensor, radii: Tensor, width: int, height: int) -> None:
+    def step_post_backward(self, step: int, means2d: Tensor, radii: Tensor, width: int, height: int,
+                           grad_scale: float = 1.0) -> None:
         """Accumulate view-space gradient norms and the largest screen radius of visible Gaussians."""
         if not self.cfg.collects_stats(step):
             return
+        self.add_statistics(*self.view_statistics(means2d, radii, width, height, grad_scale))
+
+    @torch.no_grad()
+    def view_statistics(self, means2d: Tensor, radii: Tensor, width: int, height: int,
+                        grad_scale: float = 1.0) -> tuple[Tensor, Tensor, Tensor]:
+        """One render's contribution (grad2d [N], count [N], radius fraction [N]) without adding it.
+
+        ``grad_scale`` undoes a loss that is the mean over B views (B: each view's own gradient counts, as
+        gsplat's strategy multiplies by the number of cameras). Several views' contributions are summed
+        (the radii maxed) before :meth:`add_statistics`, in one process or across ranks."""
         grad = means2d.grad
         if grad is None:
             raise RuntimeError("means2d has no gradient; call step_pre_backward before backward")
@@ -155,11 +166,18 @@ class DensityStrategy:
         if n != self.state["grad2d"].shape[0]:
             raise RuntimeError(f"strategy state tracks {self.state['grad2d'].shape[0]} Gaussians, render has {n}")
         ndc = grad * grad.new_tensor([width / 2.0, height / 2.0])
+        if grad_scale != 1.0:
+            ndc = ndc * grad_scale
         visible = radii > 0
-        self.state["grad2d"][visible] += ndc[visible].norm(dim=-1)
-        self.state["count"][visible] += 1
-        frac = radii.float() / float(max(width, height))
-        self.state["max_radii"] = torch.maximum(self.state["max_radii"], torch.where(visible, frac, 0.0))
+        norm = torch.where(visible, ndc.norm(dim=-1), 0.0)
+        frac = torch.where(visible, radii.float() / float(max(width, height)), 0.0)
+        return norm, visible.to(norm.dtype), frac
+
+    @torch.no_grad()
+    def add_statistics(self, grad2d: Tensor, count: Tensor, radius_frac: Tensor) -> None:
+        self.state["grad2d"] += grad2d
+        self.state["count"] += count
+        self.state["max_radii"] = torch.maximum(self.state["max_radii"], radius_frac)
 
     @torch.no_grad()
     def step_post_optimizer(

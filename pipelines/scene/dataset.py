@@ -6,8 +6,10 @@ or ``sparse/0/``, such as a ``scatter-recon synth`` scene).
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -16,6 +18,9 @@ from ..io.images import read_image
 from . import colmap as colmap_io
 
 TEST_EVERY = 8  # every 8th image, sorted by name (0, 8, 16, ...), is held out for testing
+# Decoded photos kept in memory per process (as 8-bit pixels, a quarter of their float size); beyond this
+# the least recently used are decoded again when next needed. 4 GiB holds ~700 1920×1080 photos.
+DEFAULT_IMAGE_CACHE_MB = 4096
 
 
 def test_indices(n_views: int) -> list[int]:
@@ -37,7 +42,9 @@ class Track:
 class Dataset:
     root: Path
     views: list[colmap_io.View]  # sorted by name
-    images: list[np.ndarray] = field(repr=False)  # float32 [H, W, 3] in [0, 1], same order as views
+    # float32 [H, W, 3] in [0, 1], same order as views: a LazyImages (decoded on first use, then cached
+    # up to a byte budget) or, without images, an empty list
+    images: Sequence[np.ndarray] = field(repr=False)
     tracks: list[Track] = field(repr=False)
     scene_center: np.ndarray = None  # [3]
     scene_radius: float = 1.0
@@ -66,8 +73,52 @@ def find_model_dir(root: Path) -> Path:
     raise UserError("no COLMAP model in sparse/ or sparse/0/", root)
 
 
-def load_dataset(root: Path, downscale: int = 1, load_images: bool = True) -> Dataset:
-    """Load ``root`` (e.g. ``WORK/calibrate``). ``downscale`` divides image size and intrinsics."""
+class LazyImages(Sequence):
+    """The views' photos as float32 [H, W, 3] in [0, 1], read and downscaled when first asked for.
+
+    The decoded 8-bit pixels are kept in a least-recently-used cache of at most ``cache_bytes`` (0: none), so
+    hundreds of full-resolution views never need to be in memory at once; a photo read again is the same
+    array bit for bit. ``stats`` counts reads and cache hits."""
+
+    def __init__(self, paths: list[Path], views: list, downscale: int, cache_bytes: int):
+        self.paths, self.views, self.downscale = paths, views, downscale
+        self.cache_bytes = max(0, int(cache_bytes))
+        self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._held = 0
+        self.stats = {"reads": 0, "hits": 0}
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[k] for k in range(*i.indices(len(self)))]
+        i = range(len(self))[i]  # negative indices, and an IndexError past the end
+        pixels = self._cache.get(i)
+        if pixels is not None:
+            self._cache.move_to_end(i)
+            self.stats["hits"] += 1
+        else:
+            pixels = _decode(self.paths[i], self.downscale, self.views[i])
+            self.stats["reads"] += 1
+            if pixels.nbytes <= self.cache_bytes:
+                self._cache[i] = pixels
+                self._held += pixels.nbytes
+                while self._held > self.cache_bytes:
+                    _, old = self._cache.popitem(last=False)
+                    self._held -= old.nbytes
+        return pixels.astype(np.float32) / 255.0
+
+    @property
+    def cached_bytes(self) -> int:
+        return self._held
+
+
+def load_dataset(root: Path, downscale: int = 1, load_images: bool = True,
+                 image_cache_mb: float = DEFAULT_IMAGE_CACHE_MB) -> Dataset:
+    """Load ``root`` (e.g. ``WORK/calibrate``). ``downscale`` divides image size and intrinsics. Photos are
+    read lazily (``LazyImages``, at most ``image_cache_mb`` of decoded pixels kept); each is checked for
+    existence here, and its size against the model when it is first read."""
     root = Path(root)
     if downscale < 1:
         raise UserError(f"downscale must be ≥ 1, got {downscale}")
@@ -79,9 +130,12 @@ def load_dataset(root: Path, downscale: int = 1, load_images: bool = True) -> Da
     if not views:
         raise UserError("the COLMAP model has no registered images", root)
     index_of_image = {v.image_id: i for i, v in enumerate(views)}
-    images = []
+    images: Sequence[np.ndarray] = []
     if load_images:
-        images = [_load(root / "images" / v.name, downscale, v) for v in views]
+        paths = [root / "images" / v.name for v in views]
+        for path, view in zip(paths, views):
+            _check_header(path, view)
+        images = LazyImages(paths, list(views), downscale, int(image_cache_mb * 2**20))
     if downscale > 1:
         views = [_scaled(v, downscale) for v in views]
     tracks = []
@@ -101,7 +155,23 @@ def load_dataset(root: Path, downscale: int = 1, load_images: bool = True) -> Da
                    scene_center=np.asarray(norm["center"]), scene_radius=float(norm["radius"]), scale=downscale)
 
 
-def _load(path: Path, downscale: int, view: colmap_io.View) -> np.ndarray:
+def _check_header(path: Path, view: colmap_io.View) -> None:
+    """The photo exists and its header gives the model's size (read without decoding the pixels)."""
+    from PIL import Image, UnidentifiedImageError
+
+    if not path.is_file():
+        raise UserError("image of the COLMAP model is missing", path)
+    try:
+        with Image.open(path) as im:
+            width, height = im.size
+    except (UnidentifiedImageError, OSError):
+        raise UserError("cannot be read as an image (corrupt, truncated or unsupported format)", path) from None
+    if (height, width) != (view.height, view.width):
+        raise UserError(f"image is {width}×{height} but the model says {view.width}×{view.height}", path)
+
+
+def _decode(path: Path, downscale: int, view: colmap_io.View) -> np.ndarray:
+    """The photo's 8-bit pixels [H, W, 3] at the dataset's size."""
     import cv2
 
     image = read_image(path)
@@ -111,7 +181,7 @@ def _load(path: Path, downscale: int, view: colmap_io.View) -> np.ndarray:
     if downscale > 1:
         h, w = view.height // downscale, view.width // downscale
         image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
-    return image.astype(np.float32) / 255.0
+    return image
 
 
 def _scaled(v: colmap_io.View, s: int) -> colmap_io.View:

@@ -11,7 +11,7 @@ from ..options import output_opt, raster_backend_opt, seed_opt, threads_opt
 
 # ConsistencyConfig switch → the train flag that turns it off
 _TERM_FLAGS = (("haze_lines", "--no-hl"), ("microflake", "--no-mf"), ("frequency", "--no-fr"))
-_SET_BY_BENCH = ("--model", "--run")
+_SET_BY_BENCH = ("--model", "--run", "--run-name", "--devices")  # bench trains in its own process
 
 
 def train_argv(tcfg) -> list[str]:

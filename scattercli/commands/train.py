@@ -6,6 +6,9 @@ from pathlib import Path
 
 import click
 
+from pipelines.common.distributed import DEFAULT_TIMEOUT_S
+from pipelines.scene.dataset import DEFAULT_IMAGE_CACHE_MB
+
 from ..options import force_opt, seed_opt, threads_opt, workspace_arg
 
 
@@ -19,8 +22,9 @@ def _model_names() -> list[str]:
 @workspace_arg()
 @click.option("--model", type=click.Choice(_model_names()), default="3dgs", show_default=True,
               help="What to train (see SPEC §4).")
-@click.option("--run", "run_name", default=None, metavar="NAME",
-              help="Output folder WORK/train/NAME (default: the model name).")
+@click.option("--run-name", "--run", "run_name", default=None, metavar="NAME",
+              help="Output folder WORK/train/NAME (default: the model name). Under torchrun spell it "
+                   "--run-name (torchrun refuses --run as an abbreviation of its --run-path).")
 @click.option("--max-steps", type=int, default=None,
               help="Optimiser steps [30000 on CUDA (the 3DGS schedule), 3000 on the CPU].")
 @click.option("--max-minutes", type=float, default=None,
@@ -84,6 +88,16 @@ def _model_names() -> list[str]:
 @click.option("--val-views", type=int, default=2, show_default=True,
               help="Training views held out for the validation loss (when early stopping is on).")
 @click.option("--val-every", type=int, default=500, show_default=True, help="Validation loss every this many steps.")
+@click.option("--batch-size", type=int, default=1, show_default=True,
+              help="Views per optimiser step on each process; the loss is their mean and density control "
+                   "counts each view's gradient.")
+@click.option("--devices", type=int, default=1, show_default=True,
+              help="Train on this many processes (torch.distributed: NCCL, one GPU each, on CUDA; gloo on "
+                   "the CPU), started here with torchrun's launcher; each renders batch-size views a step.")
+@click.option("--dist-timeout", type=float, default=DEFAULT_TIMEOUT_S, show_default=True,
+              help="Seconds a rank waits for the others in a collective before the run stops with an error.")
+@click.option("--image-cache-mb", type=float, default=DEFAULT_IMAGE_CACHE_MB, show_default=True,
+              help="Decoded photos kept in memory per process; the rest are read from disk again when needed.")
 @click.option("--resume", is_flag=True, help="Continue an unfinished run from its newest checkpoint.")
 @threads_opt
 @force_opt
@@ -94,7 +108,8 @@ def command(work: Path, model: str, run_name: str | None, max_steps: int | None,
             max_gaussians, learn_background: bool, medium_kind, medium_grid, medium_samples, medium_eval,
             medium_far, medium_lr, medium_tv, medium_init, medium_precision, no_hl: bool, no_mf: bool,
             no_fr: bool, lambda_hl, lambda_mf, lambda_fr, hl_batch, mf_points, fr_cutoff, ray_batch, nerf_samples,
-            nerf_fine_samples, nerf_width, nerf_depth, patience, val_views: int, val_every: int, resume: bool,
+            nerf_fine_samples, nerf_width, nerf_depth, patience, val_views: int, val_every: int,
+            batch_size: int, devices: int, dist_timeout: float, image_cache_mb: float, resume: bool,
             num_threads, force: bool) -> None:
     """Train a model on WORK (needs finished `calibrate` and `seed`); outputs in WORK/train/NAME/.
 
@@ -114,11 +129,41 @@ def command(work: Path, model: str, run_name: str | None, max_steps: int | None,
       scatter-recon train work/ --model nerf --max-steps 3000 --ray-batch 1024
       scatter-recon train work/ --run quick --max-steps 2000 --eval-every 500 --downscale 2
       scatter-recon train work/ --run quick --max-steps 2000 --eval-every 500 --downscale 2 --resume
+      scatter-recon train work/ --model full --devices 2            (2 processes, one view each per step)
+      torchrun --nproc-per-node 4 -m scattercli train work/ --model full --run-name full-4gpu
     """
     options = dict(locals())  # the parameters above, by name
     from pipelines.train import run
 
-    run(config_from_options(**options))
+    cfg = config_from_options(**options)  # checks the options before any process starts
+    if devices > 1:
+        _launch(devices, cfg)
+        return
+    run(cfg)
+
+
+def _launch(devices: int, cfg) -> None:
+    """``--devices N``: the same command without --devices, as N ranks (torchrun's launcher)."""
+    import os
+
+    from pipelines.common.distributed import env_world, launch, strip_option
+    from pipelines.common.errors import UserError
+    from pipelines.train import training_device
+
+    if env_world()[1] > 1:
+        raise UserError("--devices starts the ranks itself; under torchrun leave it out (--nproc-per-node sets them)")
+    device = training_device(cfg.backend)
+    if device.type == "cuda":
+        import torch
+
+        if devices > torch.cuda.device_count():
+            raise UserError(f"--devices {devices}: only {torch.cuda.device_count()} CUDA device(s) are visible")
+    else:  # gloo on the CPU: the cores shared out between the ranks unless --num-threads says otherwise
+        os.environ.setdefault("OMP_NUM_THREADS", str(cfg.num_threads or max(1, (os.cpu_count() or 1) // devices)))
+    argv = click.get_current_context().meta.get("scatter.argv")
+    if argv is None:
+        raise UserError("--devices needs the command line it was given (run it as `scatter-recon train ...`)")
+    launch(devices, strip_option(argv, "--devices"))
 
 
 def config_from_options(*, work: Path, model: str, run_name, max_steps, max_minutes, seed, backend, downscale,
@@ -128,7 +173,8 @@ def config_from_options(*, work: Path, model: str, run_name, max_steps, max_minu
                         medium_lr, medium_tv, medium_init, medium_precision, no_hl, no_mf, no_fr, lambda_hl,
                         lambda_mf, lambda_fr, hl_batch, mf_points, fr_cutoff, ray_batch, nerf_samples,
                         nerf_fine_samples, nerf_width, nerf_depth, patience, val_views, val_every, resume,
-                        num_threads, force):
+                        num_threads, force, batch_size=1, devices=1, dist_timeout=DEFAULT_TIMEOUT_S,
+                        image_cache_mb=DEFAULT_IMAGE_CACHE_MB):
     """The TrainConfig of train's options (its parameters are the command's, by name), for the command and
     for commands that pass train options on (``bench --train-args``)."""
     from dataclasses import replace
@@ -140,6 +186,8 @@ def config_from_options(*, work: Path, model: str, run_name, max_steps, max_minu
     from pipelines.model.registry import CONSISTENCY_MODELS, MEDIUM_MODELS, RAY_MODELS
     from pipelines.train import TrainConfig, default_budget, default_densify, training_device
 
+    if devices < 1:
+        raise UserError(f"--devices must be at least 1, got {devices}")
     budget = default_budget(backend)
     max_steps = budget.max_steps if max_steps is None else max_steps
     if max_steps < 1:
@@ -177,4 +225,5 @@ def config_from_options(*, work: Path, model: str, run_name, max_steps, max_minu
                     max_minutes=max_minutes, seed=seed, backend=backend,
                     downscale=downscale, checkpoint_every=checkpoint_every, eval_every=eval_every,
                     log_every=log_every, sh_degree_interval=sh_degree_interval, densify=strategy,
-                    learn_background=learn_background, num_threads=num_threads, resume=resume, force=force)
+                    learn_background=learn_background, num_threads=num_threads, resume=resume, force=force,
+                    batch_size=batch_size, dist_timeout=dist_timeout, image_cache_mb=image_cache_mb)
