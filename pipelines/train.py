@@ -274,7 +274,10 @@ class _SigintFlag:
     def __init__(self, world: World | None = None):
         self.raised = False
         self.previous: dict[int, Any] = {}
-        self.signals = [signal.SIGINT] + ([signal.SIGTERM] if world is not None and world.distributed else [])
+        # Under torchrun a Ctrl-C reaches each rank twice (from the terminal, then forwarded by the agent),
+        # and the agent itself escalates to SIGKILL after its shutdown timeout: repeats are not an abort.
+        self.distributed = world is not None and world.distributed
+        self.signals = [signal.SIGINT] + ([signal.SIGTERM] if self.distributed else [])
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():
@@ -283,7 +286,7 @@ class _SigintFlag:
         return self
 
     def _handle(self, signum, frame):
-        if self.raised:
+        if self.raised and not self.distributed:
             raise KeyboardInterrupt
         self.raised = True
 
@@ -443,9 +446,9 @@ def _run_ranks(cfg: TrainConfig, device: torch.device, world: World) -> Path:
     record["distributed"] = distributed
     before = session.checkpoint_batch
     if before and (before.get("world_size"), before.get("global_batch")) != (world.size, global_batch):
-        info(f"train: the checkpoint's run took {before.get('global_batch')} views per step on "
-             f"{before.get('world_size')} process(es); from step {start_step + 1} on it takes {global_batch} on "
-             f"{world.size}")
+        info(f"train: the checkpoint's run had {before.get('world_size')} process(es) and "
+             f"{before.get('global_batch')} view(s) per step; from step {start_step + 1} on it has {world.size} "
+             f"and {global_batch}")
 
     val_text = f" / {len(val_idx)} validation (patience {cfg.patience})" if val_idx else ""
     batch_text = ""
@@ -513,7 +516,7 @@ def _run_ranks(cfg: TrainConfig, device: torch.device, world: World) -> Path:
                     final_eval = evaluate(session.model, cameras, images, test_idx, cfg, step)
                     row.update(final_eval)
                 row["elapsed_s"] = round(time.perf_counter() - t0, 3)
-                metrics_file.write(json.dumps(row) + "\\n")
+                metrics_file.write(json.dumps(row) + "\n")
                 metrics_file.flush()
                 bar.update(task, stats=_stats_text(row))
             if step % cfg.checkpoint_every == 0 or last or interrupted:
@@ -538,6 +541,7 @@ def _run_ranks(cfg: TrainConfig, device: torch.device, world: World) -> Path:
 
     _test_dump_rank_state(world, session)
     if not world.is_main:
+        world.barrier("the end of the run")  # leave together: rank 0 is writing the run's files
         return run_dir
     from .io.ply import write_gaussian_ply
 
@@ -561,6 +565,7 @@ def _run_ranks(cfg: TrainConfig, device: torch.device, world: World) -> Path:
             "stopped_at": stopped_at, "best_val_loss": session.early["best"],
             "best_step": session.early["best_step"], "validation_views": [dataset.names[i] for i in val_idx]}
     atomic.write_json(run_dir / MANIFEST, record)
+    world.barrier("the end of the run")
     psnr_text = f", test PSNR {final_eval['test_psnr']:.2f} dB" if final_eval.get("test_psnr") is not None else ""
     info(f"train: done, {_size_text(session.model)}{psnr_text} → {run_dir}")
     return run_dir
@@ -711,7 +716,7 @@ def _train_step(cfg: TrainConfig, s: _Session, step: int, images, cameras,
         if before:
             _merge_buffers(world, before, s.model.shared_buffers(), step)
     if world.distributed:
-        keys = sorted(sums)
+        keys = list(sums)  # the same terms in the same order on every rank
         summary = torch.tensor([loss_sum, psnr_sum, float(failed), *(sums[k] for k in keys)], dtype=torch.float64,
                                device=world.device)
         world.all_reduce_(summary, what=f"the loss of step {step}")

@@ -32,6 +32,10 @@ class RankLost(UserError):
     exit_code = 1
 
 
+class Interrupted(UserError):
+    exit_code = 130
+
+
 @dataclass
 class World:
     """This process's place in the run. ``size == 1``: no process group, every collective is a no-op."""
@@ -203,21 +207,26 @@ def launch(nprocs: int, argv: list[str], *, what: str = "train") -> None:
     the first failure comes back as one line naming the rank and how it ended."""
     import logging
 
+    from torch.distributed.elastic.multiprocessing.api import SignalException
     from torch.distributed.elastic.multiprocessing.errors import ChildFailedError
     from torch.distributed.run import get_args_parser, run as torchrun
 
     args = get_args_parser().parse_args(
         ["--standalone", "--nnodes", "1", "--nproc-per-node", str(nprocs), "--max-restarts", "0",
          "--monitor-interval", "0.5", "-m", "scattercli", *argv])
-    # torchrun's agent logs each start and stop at INFO/WARNING; the one-line summary below says what matters
-    for name in ("torch.distributed.elastic", "torch.distributed.run", "torch.distributed.launcher"):
-        logging.getLogger(name).setLevel(logging.ERROR)
+    # torchrun's agent logs each start and stop, and a failure as a table; the one line below says it
+    for name in list(logging.root.manager.loggerDict):
+        if name.startswith("torch.distributed"):
+            logging.getLogger(name).setLevel(logging.CRITICAL)
     try:
         torchrun(args)
     except ChildFailedError as exc:
         rank, failure = exc.get_first_failure()
-        raise UserError(f"{what} with {nprocs} processes stopped: rank {rank} {_how_it_ended(failure)}; the "
-                        "other ranks were stopped (its own message is above)") from None
+        raise UserError(f"{what} with {nprocs} processes stopped: rank {rank} {_how_it_ended(failure)}, and "
+                        "the other ranks were stopped") from None
+    except SignalException as exc:  # Ctrl-C or SIGTERM: the agent passed it on to the ranks and waited
+        raise Interrupted(f"{what} with {nprocs} processes interrupted by {exc.sigval.name}; the ranks "
+                          "were asked to checkpoint and stop (rank 0 says where, above)") from None
     finally:
         sys.stdout.flush()
 
