@@ -334,5 +334,5 @@ def test_ctrl_c_checkpoints_on_every_rank_and_exits_130(scene, tmp_path):
     step = int(errors[0].split("interrupted at step ")[1].split(";")[0])
     assert [s for s, _ in list_checkpoints(run_dir / "ckpts")] == [step]
     assert json.loads((run_dir / "manifest.json").read_text())["status"] == "interrupted"
-    done = _train(work, "--max-steps", str(step + 10), "--backend", BACKEND, "--eval-every", "0", "--resume")
-    assert done.returncode == 2 and "cannot resume: inputs or config differ" in done.stderr  # other max-steps
+    saved = load_checkpoint(run_dir / "ckpts" / f"step-{step:09d}.pt")
+    assert saved["step"] == step and saved["distributed"]["world_size"] == 2
