@@ -1,10 +1,14 @@
 """The CUDA path against the CPU path, in one run: agreement and speed of gsplat vs the native kernel.
 
     .venv/bin/python benchmarks/bench_cuda.py [--configs 20k@160x120,100k@512x384]
+        [--train-scene sample_data/fog | --train-work WORK] [--train-steps 300]
 
 Prints one JSON line per configuration: forward and forward+backward milliseconds on each backend,
 their ratio (cpu over cuda), and the largest differences of the rendered colour, alpha and depth and
-the cosine similarity of each gradient between the two. Needs a CUDA device and gsplat
+the cosine similarity of each gradient between the two. Then one line of training on 1 GPU against N
+GPUs (N = the visible devices, at least 2; NCCL, one rank per GPU, `train --devices N`): steps/s, views/s
+and the scaling efficiency, from bench_distributed.py's speed measurement; with a single GPU the N-GPU
+run is reported as skipped. Needs a CUDA device and gsplat
 (`pip install -c constraints.txt -e '.[cuda]'`); without them it says so and exits with status 2.
 """
 
@@ -69,6 +73,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--configs", default="20k@160x120,100k@512x384")
     parser.add_argument("--reps", type=int, default=20)
+    parser.add_argument("--train-scene", default=str(Path(__file__).resolve().parents[1] / "sample_data" / "fog"),
+                        help="scene for the 1-vs-N-GPU training comparison (imported: needs pycolmap and open3d)")
+    parser.add_argument("--train-work", default=None, help="a calibrated, seeded work folder to train on instead")
+    parser.add_argument("--train-steps", type=int, default=300)
+    parser.add_argument("--no-train", action="store_true", help="only the rasterizer comparison")
     args = parser.parse_args()
     if "cuda" not in available_backends():
         print("bench_cuda: needs a CUDA device and gsplat (pip install -c constraints.txt -e '.[cuda]')",
@@ -94,6 +103,15 @@ def main() -> None:
             "max_abs_diff_depth": float((cpu["depth"] - gpu["depth"]).abs().max()),
             "grad_cosine": dict(zip(["means", "quats", "scales", "opacities", "colors"], [round(c, 5) for c in cosine])),
         }), flush=True)
+    if not args.no_train:
+        from argparse import Namespace
+
+        from bench_distributed import speed
+
+        ranks = max(2, torch.cuda.device_count())
+        line = speed(Namespace(scene=args.train_scene, work=args.train_work, steps=args.train_steps, ranks=ranks,
+                               backend="cuda"), "cuda")
+        print(json.dumps({**line, "bench": "cuda_1_vs_n_gpus", "gpu": torch.cuda.get_device_name()}), flush=True)
 
 
 if __name__ == "__main__":

@@ -69,17 +69,27 @@ def steps_per_second(run_dir: Path, steps: int) -> float:
 
 
 def speed(args, device_type: str) -> dict:
+    """The speed line (see the module's docstring). ``args.work``, when set, is a calibrated and seeded work
+    folder to copy instead of importing ``args.scene`` (the GPU machine has no open3d for `seed`)."""
+    import shutil
+
     with tempfile.TemporaryDirectory(prefix="bench-dist-") as tmp:
-        work = import_scene(Path(args.scene), Path(tmp) / "work")
+        work = Path(tmp) / "work"
+        if getattr(args, "work", None):
+            for part in ("calibrate", "seed"):
+                shutil.copytree(Path(args.work) / part, work / part)
+        else:
+            import_scene(Path(args.scene), work)
         cores = os.cpu_count() or 1
         common = [*CLI, "train", str(work), "--model", "3dgs", "--no-densify", "--max-steps", str(args.steps),
                   "--log-every", "5", "--eval-every", "0", "--checkpoint-every", str(args.steps), "--backend",
                   args.backend]
         runs = {"single": ([], {}), "single_1t": (["--num-threads", str(max(1, cores // args.ranks))], {}),
                 f"ranks_{args.ranks}": (["--devices", str(args.ranks)], {})}
-        if device_type == "cuda":
+        if device_type == "cuda":  # one GPU per rank; threads do not matter there
             import torch
 
+            runs.pop("single_1t")
             if torch.cuda.device_count() < args.ranks:
                 runs.pop(f"ranks_{args.ranks}")
         out: dict = {"bench": "distributed_speed", "scene": str(args.scene), "steps": args.steps,
@@ -96,7 +106,8 @@ def speed(args, device_type: str) -> dict:
         key = f"ranks_{args.ranks}"
         if key in out:
             out["ratio"] = round(out[key]["views_per_s"] / out["single"]["views_per_s"], 3)
-            out["scaling_efficiency"] = round(out[key]["views_per_s"] / (args.ranks * out["single_1t"]["views_per_s"]), 3)
+            one = out.get("single_1t", out["single"])  # on CUDA one GPU is one rank's share
+            out["scaling_efficiency"] = round(out[key]["views_per_s"] / (args.ranks * one["views_per_s"]), 3)
         else:
             out["skipped"] = f"{args.ranks} ranks need {args.ranks} GPUs"
         return out
@@ -137,6 +148,7 @@ def memory(args) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scene", default=str(REPO / "sample_data" / "fog"))
+    parser.add_argument("--work", default=None, help="a calibrated and seeded work folder to use instead of --scene")
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--ranks", type=int, default=2)
     parser.add_argument("--backend", default="auto")
