@@ -115,7 +115,8 @@ fi
 
 # --- the CUDA tests (they skip themselves without CUDA and gsplat)
 if [ "$CUDA" = "1" ]; then
-    step tests 240 "$PY" -m pytest -q -p no:cacheprovider -m cuda -rs tests
+    # only the files that hold CUDA tests: the others import what the GPU machine lacks (open3d)
+    step tests 240 "$PY" -m pytest -q -p no:cacheprovider -m cuda -rs $(grep -l "mark.cuda" tests/test_*.py)
 else
     skip tests "no CUDA device"
 fi
@@ -128,10 +129,12 @@ else
 fi
 
 # --- a short training run of 3dgs and hybrid on the prepared fog sample (CPU: a few steps, as a smoke test)
-WORK="$DEVICE_DIR/work-fog"
+WORK=$(mktemp -d /tmp/scatter-work.XXXXXX)/work-fog  # a copy: the carried folder stays as prepared
+trap 'rm -rf "$(dirname "$WORK")"' EXIT
+[ -d "$DEVICE_DIR/work-fog/seed" ] && cp -r "$DEVICE_DIR/work-fog" "$WORK"
 if [ ! -d "$WORK/seed" ]; then
-    skip train_3dgs "no prepared work folder $WORK (run: benchmarks/device_check.sh prepare)"
-    skip train_hybrid "no prepared work folder $WORK"
+    skip train_3dgs "no prepared work folder $DEVICE_DIR/work-fog (run: benchmarks/device_check.sh prepare)"
+    skip train_hybrid "no prepared work folder $DEVICE_DIR/work-fog"
 else
     if [ "$CUDA" = "1" ]; then TRAIN=(--backend cuda --max-steps 2000 --eval-every 1000); else TRAIN=(--backend auto --max-steps 20 --eval-every 0); fi
     for model in 3dgs hybrid; do

@@ -342,6 +342,8 @@ def _run(cfg: TrainConfig) -> Path:
     cfg = resolve(cfg)
     device = training_device(cfg.backend)  # before anything is written: a bad --backend leaves no trace
     world = init_world(device.type, cfg.dist_timeout)
+    if device.type == "cuda":  # under NCCL each rank has its own GPU (LOCAL_RANK), set as current by init_world
+        device = torch.device("cuda", torch.cuda.current_device())
     try:
         if world.distributed and not world.is_main:
             console.quiet = True  # rank 0 speaks for the run; the others print only their own failures
@@ -365,6 +367,9 @@ def _run_ranks(cfg: TrainConfig, device: torch.device, world: World) -> Path:
     if run_dir.exists() and previous is None and any(run_dir.iterdir()):
         raise UserError(f"exists but is not a scatter-recon train run (no {MANIFEST}); move it away or pick "
                         "another --run-name", run_dir)
+    if previous is not None and isinstance(previous.get("config"), dict):
+        # runs from before --batch-size took one view per step
+        previous = {**previous, "config": {"batch_size": 1, **previous["config"]}}
     same = previous is not None and previous.get("inputs") == inputs and previous.get("config") == config
     clear = cfg.force
     if previous is not None and not cfg.force:
@@ -608,6 +613,8 @@ def _new_session(cfg: TrainConfig, model, dataset, train_idx: list[int]) -> _Ses
 
 def _restore(session: _Session, cfg: TrainConfig, path: Path, config: dict[str, Any]) -> int:
     data = load_checkpoint(path)
+    if isinstance(data.get("config"), dict) and "batch_size" not in data["config"]:
+        data["config"] = {"batch_size": 1, **data["config"]}  # written before --batch-size (one view per step)
     if data.get("config") != config:
         raise UserError("checkpoint was written with another config; --force starts over", path)
     if data.get("model_name") != session.model.name:

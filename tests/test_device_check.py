@@ -136,6 +136,7 @@ def test_without_cuda_the_script_installs_skips_the_gpu_steps_and_trains_on_the_
     assert "not for this interpreter: old_probe-1.0-cp27-cp27mu-manylinux1_x86_64.whl" in install["note"]
     site = Path(install["note"].split(" into ")[1].split(";")[0])
     assert (site / "scatter_probe.py").read_text() == "VALUE = 42\n" and not (site / "old_probe.py").exists()
+    shutil.rmtree(site)
     assert steps["native"]["status"] == "ok" and "cpu" in steps["native"]["note"]
     for name in ("gsplat", "tests", "bench_cuda"):
         assert steps[name] == {"status": "skipped", "seconds": 0, "note": "no CUDA device"}, name
