@@ -54,7 +54,7 @@ test: setup
 
 # CPU benchmarks; benchmarks/bench_cuda.py (CUDA vs CPU) needs a GPU and gsplat, run it by hand there.
 bench: setup
-	@for b in calibrate synth raster train render; do $(BIN)/python benchmarks/bench_$$b.py || exit 1; done
+	@for b in calibrate synth raster train render distributed; do $(BIN)/python benchmarks/bench_$$b.py || exit 1; done
 	$(BIN)/python benchmarks/bench_train.py --quality
 
 clean:
