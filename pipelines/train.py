@@ -429,7 +429,7 @@ def _run_ranks(cfg: TrainConfig, device: torch.device, world: World) -> Path:
         raise UserError(f"early stopping holds out {len(val_idx)} training views but there are only "
                         f"{len(train_idx)}; lower --val-views or pass --patience 0", calib)
     train_idx = [i for i in train_idx if i not in val_idx]
-    images = DeviceImages(dataset.images, device)
+    images = DeviceImages(dataset.images, device, int(cfg.image_cache_mb * 2**20))
     cameras = [camera_from_view(v, device) for v in dataset.views]
     model = MODELS[cfg.model](read_gaussian_ply(init_ply), dataset, cfg).to(device)
     model.attach(dataset, train_idx)
@@ -806,17 +806,40 @@ def _from_rank0(world: World, value: float, what: str) -> float:
 
 
 class DeviceImages:
-    """The dataset's photos as tensors on the training device, read when a step needs them (the dataset's
-    LazyImages decides what stays in memory)."""
+    """The dataset's photos as float32 tensors on the training device, read when a step needs them (the
+    dataset's LazyImages decides what stays in memory on the host). On CUDA the 8-bit pixels of the photos used
+    so far also stay on the GPU, least recently used first out, within ``cache_bytes``: a step then uploads
+    nothing, and the conversion to float happens there (the same numbers: one correctly rounded division)."""
 
-    def __init__(self, images, device: torch.device):
+    def __init__(self, images, device: torch.device, cache_bytes: int = 0, keep_on_device: bool | None = None):
         self.images, self.device = images, device
+        keep = device.type == "cuda" if keep_on_device is None else keep_on_device
+        self.cache_bytes = int(cache_bytes) if keep else 0
+        self._held = 0
+        self._on_device: dict[int, torch.Tensor] = {}  # insertion order = least recently used first
 
     def __len__(self) -> int:
         return len(self.images)
 
     def __getitem__(self, i: int) -> torch.Tensor:
-        return torch.from_numpy(np.ascontiguousarray(self.images[i])).to(self.device)
+        if not self.cache_bytes:
+            return torch.from_numpy(np.ascontiguousarray(self.images[i])).to(self.device)
+        pixels = self._on_device.pop(i, None)
+        if pixels is None:
+            pixels = torch.from_numpy(np.ascontiguousarray(self.images.raw(i))).to(self.device)
+            self._held += pixels.nbytes
+            while self._held > self.cache_bytes and self._on_device:
+                self._held -= self._on_device.pop(next(iter(self._on_device))).nbytes
+        if pixels.nbytes <= self.cache_bytes:
+            self._on_device[i] = pixels
+        else:
+            self._held -= pixels.nbytes
+        return pixels.float() / 255.0
+
+    def pixels(self, i: int, xy: torch.Tensor) -> torch.Tensor:
+        """Photo ``i``'s colours [P, 3] at integer pixels ``xy`` [P, 2] (x, y), on the device."""
+        xy = xy.cpu().numpy()
+        return torch.from_numpy(self.images.pixels(i, xy[:, 1], xy[:, 0])).to(self.device)
 
 
 # ---- test hooks (environment variables, read only by the tests) ----
@@ -837,13 +860,12 @@ def _test_dump_rank_state(world: World, s: _Session) -> None:
         torch.save(s.model.state_dict(), Path(folder) / f"rank-{world.rank}.pt")
 
 
-def _pixels_of(images: list[torch.Tensor], views: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
+def _pixels_of(images: DeviceImages, views: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
     """The photos' colours [B, 3] at integer ``pixels`` [B, 2] (x, y) of ``views`` [B]."""
-    out = torch.empty(views.shape[0], 3, dtype=images[0].dtype, device=images[0].device)
+    out = torch.empty(views.shape[0], 3, dtype=torch.float32, device=images.device)
     for v in views.unique().tolist():
         rows = (views == v).nonzero()[:, 0]
-        px = pixels[rows].to(images[v].device)
-        out[rows.to(out.device)] = images[v][px[:, 1], px[:, 0]]
+        out[rows.to(out.device)] = images.pixels(v, pixels[rows])
     return out
 
 

@@ -74,3 +74,20 @@ def test_training_without_a_cache_gives_the_same_numbers(scene, tmp_path):
     uncached = run(_cfg(_copy_scene(scene, tmp_path / "b"), num_threads=1, image_cache_mb=0))
     a, b = _final_params(cached), _final_params(uncached)
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_device_copies_keep_to_their_budget_and_equal_the_host_conversion(scene):
+    """The training loop's view of the photos: with copies kept on the device (what it does on CUDA, here on
+    the CPU), the same float32 values as converting on the host, and at most the budget held."""
+    from pipelines.train import DeviceImages
+
+    one = 64 * 48 * 3
+    data = load_dataset(scene / "calibrate")
+    plain = DeviceImages(data.images, torch.device("cpu"))
+    kept = DeviceImages(data.images, torch.device("cpu"), cache_bytes=2 * one, keep_on_device=True)
+    for i in (0, 1, 2, 0, 5, 5, 3):
+        assert torch.equal(kept[i], plain[i]) and kept[i].dtype == torch.float32
+        assert kept._held <= 2 * one and len(kept._on_device) <= 2
+    assert list(kept._on_device) == [5, 3]  # the two used last
+    xy = torch.tensor([[0, 0], [63, 47], [10, 5]])
+    assert torch.equal(plain.pixels(4, xy), plain[4][xy[:, 1], xy[:, 0]])

@@ -93,21 +93,30 @@ class LazyImages(Sequence):
     def __getitem__(self, i):
         if isinstance(i, slice):
             return [self[k] for k in range(*i.indices(len(self)))]
+        return self.raw(i).astype(np.float32) / 255.0
+
+    def raw(self, i: int) -> np.ndarray:
+        """Photo ``i``'s 8-bit pixels [H, W, 3] (the cached array itself: do not write to it)."""
         i = range(len(self))[i]  # negative indices, and an IndexError past the end
         pixels = self._cache.get(i)
         if pixels is not None:
             self._cache.move_to_end(i)
             self.stats["hits"] += 1
-        else:
-            pixels = _decode(self.paths[i], self.downscale, self.views[i])
-            self.stats["reads"] += 1
-            if pixels.nbytes <= self.cache_bytes:
-                self._cache[i] = pixels
-                self._held += pixels.nbytes
-                while self._held > self.cache_bytes:
-                    _, old = self._cache.popitem(last=False)
-                    self._held -= old.nbytes
-        return pixels.astype(np.float32) / 255.0
+            return pixels
+        pixels = _decode(self.paths[i], self.downscale, self.views[i])
+        self.stats["reads"] += 1
+        if pixels.nbytes <= self.cache_bytes:
+            self._cache[i] = pixels
+            self._held += pixels.nbytes
+            while self._held > self.cache_bytes:
+                _, old = self._cache.popitem(last=False)
+                self._held -= old.nbytes
+        return pixels
+
+    def pixels(self, i: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """Photo ``i``'s colours [P, 3] at integer (row, col), as ``self[i][rows, cols]`` without converting the
+        whole photo."""
+        return self.raw(i)[rows, cols].astype(np.float32) / 255.0
 
     @property
     def cached_bytes(self) -> int:
