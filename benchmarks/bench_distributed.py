@@ -37,15 +37,8 @@ import tempfile
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-CLI = [sys.executable, "-m", "scattercli.main", "-q"]
-
-
-def import_scene(scene: Path, work: Path) -> Path:
-    model = scene / "sparse" / "0" if (scene / "sparse" / "0").is_dir() else scene / "sparse"
-    subprocess.run([*CLI, "calibrate", str(scene / "images"), "-o", str(work), "--colmap", str(model)], check=True)
-    subprocess.run([*CLI, "seed", str(work)], check=True)
-    return work
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_train import CLI, REPO, import_scene  # noqa: E402  (the same scene import as the training benchmark)
 
 
 def peak_rss_mb(argv: list[str], env: dict[str, str] | None = None) -> tuple[float, float]:

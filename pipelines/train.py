@@ -481,8 +481,8 @@ def _run_ranks(cfg: TrainConfig, device: torch.device, world: World) -> Path:
         task = bar.add_task(f"train {cfg.run_name}", total=cfg.max_steps, completed=start_step, stats="")
         stopped_at = None
         for step in range(start_step + 1, cfg.max_steps + 1):
-            if step == kill_at:
-                os.kill(os.getpid(), signal.SIGKILL)
+            if kill_at is not None and step == kill_at[0]:
+                os.kill(os.getpid(), kill_at[1])
             loss_value, train_psnr, extra = _train_step(cfg, session, step, images, cameras, world)
             if not math.isfinite(loss_value) or not _finite_params(session.optimizer):
                 what = "loss" if not math.isfinite(loss_value) else "parameters"
@@ -843,13 +843,15 @@ class DeviceImages:
 
 
 # ---- test hooks (environment variables, read only by the tests) ----
-def _test_kill_step(world: World) -> int | None:
-    """SCATTER_RECON_TEST_KILL="RANK:STEP": that rank SIGKILLs itself at the start of that step."""
+def _test_kill_step(world: World) -> tuple[int, int] | None:
+    """SCATTER_RECON_TEST_KILL="RANK:STEP[:stop]": at the start of that step that rank SIGKILLs itself (or,
+    with ``stop``, SIGSTOPs itself: a rank that hangs). Returns (step, signal) for this rank."""
     spec = os.environ.get("SCATTER_RECON_TEST_KILL")
     if not spec:
         return None
-    rank, step = (int(x) for x in spec.split(":"))
-    return step if rank == world.rank else None
+    rank, step, *how = spec.split(":")
+    sig = signal.SIGSTOP if how == ["stop"] else signal.SIGKILL
+    return (int(step), sig) if int(rank) == world.rank else None
 
 
 def _test_dump_rank_state(world: World, s: _Session) -> None:

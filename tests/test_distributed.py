@@ -207,6 +207,21 @@ def test_killed_rank_stops_the_run_and_resume_works_with_any_number_of_ranks(tra
     assert [r["step"] for r in rows] == list(range(5, 31, 5))
 
 
+def test_a_hung_rank_stops_the_others_after_the_collective_timeout(tracked, tmp_path):
+    """Rank 1 stops (SIGSTOP) at step 15: rank 0 gives up after --dist-timeout 5 s with a line that says so,
+    torchrun's failure handling ends the hung rank, and the run exits instead of waiting forever."""
+    work = _copy_scene(tracked, tmp_path)
+    t0 = time.monotonic()
+    hung = _train(work, "--model", "hybrid", *MEDIUM, *SCHEDULE, "--devices", "2", "--dist-timeout", "5",
+                  timeout=240, SCATTER_RECON_TEST_KILL="1:15:stop")
+    assert hung.returncode != 0 and time.monotonic() - t0 < 120, hung.stderr
+    errors = [line for line in hung.stderr.splitlines() if line.startswith("error:")]
+    assert errors[0].startswith("error: rank 0 of 2: the loss of step 15 failed, another rank died, hung for more "
+                                "than --dist-timeout 5 s or left"), hung.stderr
+    assert errors[-1].startswith("error: train with 2 processes stopped: rank 0 exited with status 1")
+    assert [s for s, _ in list_checkpoints(work / "train" / "hybrid" / "ckpts")] == [10]
+
+
 # ---------------------------------------------------------------- torchrun's command line
 
 
