@@ -2,7 +2,7 @@
 lazy photo loading on a 300-view scene.
 
     .venv/bin/python benchmarks/bench_distributed.py [--scene sample_data/fog] [--steps 200] [--ranks 2]
-    .venv/bin/python benchmarks/bench_distributed.py --only-memory [--views 300] [--size 960x540]
+    .venv/bin/python benchmarks/bench_distributed.py --only-memory [--views 300] [--size 1280x720]
     .venv/bin/python benchmarks/bench_distributed.py --only-speed
 
 Speed: the scene is imported (calibrate --colmap, seed); `train --model 3dgs --no-densify` (so the number
@@ -16,11 +16,15 @@ Rates are timed from metrics.jsonl's elapsed_s between the logged rows after the
 one-thread process's views/s), the textbook definition with each rank's resources held fixed.
 On a GPU machine with fewer than N GPUs the N-rank run is skipped (NCCL puts one rank on each GPU).
 
-Memory: `synth --preset fog --views 300` at --size, imported, then in fresh processes
+Memory: a 300-view scene at --size (1280×720), rendered from 2000 random Gaussians on a ring of cameras
+(`pipelines.synth.splats`, seconds instead of the 20 minutes `synth --preset fog` takes at that size: the
+photos' content does not matter here), then in fresh processes
   * ``eager_reference``: every photo decoded to float32 at once, as train did before it read lazily;
-  * ``train_default``: 20 steps of train with the default --image-cache-mb (4096);
-  * ``train_cache_256``: the same with --image-cache-mb 256.
-Each reports the peak resident memory (ru_maxrss) of its process; ``ratio`` = train_cache_256 ÷
+  * ``train_default``: --memory-steps (300: every training view at least once, then the 38 test views of
+    the final evaluation) of train --no-densify with the default --image-cache-mb (4096, all photos fit);
+  * ``train_cache_256``: the same with --image-cache-mb 256;
+  * ``ranks_2_cache_256``: the same as 2 ranks (--devices 2), the largest process's peak.
+Each reports the peak resident memory (ru_maxrss) of its largest process; ``ratio`` = train_cache_256 ÷
 eager_reference.
 
 Prints one JSON line per measurement.
@@ -116,22 +120,23 @@ print(sum(im.nbytes for im in images))
 
 
 def memory(args) -> dict:
+    from pipelines.synth.splats import splat_workspace
+
     w, h = (int(v) for v in args.size.split("x"))
     with tempfile.TemporaryDirectory(prefix="bench-mem-") as tmp:
         t0 = time.perf_counter()
-        scene = Path(tmp) / "scene"
-        subprocess.run([*CLI, "synth", str(scene), "--preset", "fog", "--views", str(args.views), "--size",
-                        f"{w}x{h}", "--gt", "test"], check=True)
-        work = import_scene(scene, Path(tmp) / "work")
-        made_s = time.perf_counter() - t0
+        work = splat_workspace(Path(tmp) / "work", n_views=args.views, width=w, height=h, n_gaussians=2000)
         out: dict = {"bench": "distributed_memory", "views": args.views, "size": f"{w}x{h}",
-                     "scene_s": round(made_s, 1), "float32_photos_mb": round(args.views * w * h * 12 / 2**20, 1)}
-        rss, _ = peak_rss_mb([sys.executable, "-c", EAGER, str(work / "calibrate")], env={**os.environ,
-                                                                                           "PYTHONPATH": str(REPO)})
+                     "scene_s": round(time.perf_counter() - t0, 1), "steps": args.memory_steps,
+                     "float32_photos_mb": round(args.views * w * h * 12 / 2**20, 1),
+                     "uint8_photos_mb": round(args.views * w * h * 3 / 2**20, 1)}
+        rss, _ = peak_rss_mb([sys.executable, "-c", EAGER, str(work / "calibrate")],
+                             env={**os.environ, "PYTHONPATH": str(REPO)})
         out["eager_reference"] = {"peak_rss_mb": round(rss, 1)}
-        train = [*CLI, "train", str(work), "--model", "3dgs", "--max-steps", "20", "--eval-every", "0",
-                 "--checkpoint-every", "20", "--backend", args.backend, "--max-gaussians", "20000"]
-        for name, extra in (("train_default", []), ("train_cache_256", ["--image-cache-mb", "256"])):
+        train = [*CLI, "train", str(work), "--model", "3dgs", "--no-densify", "--max-steps", str(args.memory_steps),
+                 "--eval-every", "0", "--checkpoint-every", str(args.memory_steps), "--backend", args.backend]
+        for name, extra in (("train_default", []), ("train_cache_256", ["--image-cache-mb", "256"]),
+                            ("ranks_2_cache_256", ["--image-cache-mb", "256", "--devices", "2"])):
             rss, wall = peak_rss_mb([*train, "--run-name", name, *extra])
             out[name] = {"peak_rss_mb": round(rss, 1), "wall_s": round(wall, 1)}
         out["ratio"] = round(out["train_cache_256"]["peak_rss_mb"] / out["eager_reference"]["peak_rss_mb"], 3)
@@ -146,7 +151,8 @@ def main() -> None:
     parser.add_argument("--ranks", type=int, default=2)
     parser.add_argument("--backend", default="auto")
     parser.add_argument("--views", type=int, default=300)
-    parser.add_argument("--size", default="960x540")
+    parser.add_argument("--size", default="1280x720")
+    parser.add_argument("--memory-steps", type=int, default=300)
     parser.add_argument("--only-speed", action="store_true")
     parser.add_argument("--only-memory", action="store_true")
     args = parser.parse_args()

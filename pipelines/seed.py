@@ -18,10 +18,10 @@ import numpy as np
 from .common.console import console, info
 from .common.errors import UserError
 from .common.stage import StageContext, require_done, run_stage
-from .io.ply import GaussianPly, rgb_to_sh_dc, write_gaussian_ply
+from .io.ply import write_gaussian_ply
+from .model.gaussians import initial_gaussians
 from .scene import colmap as colmap_io
 
-INITIAL_OPACITY = 0.1
 
 
 @dataclass
@@ -115,22 +115,3 @@ def clean_points(xyz, rgb, centers, radius, cfg: SeedConfig):
     return cloud, stats
 
 
-def initial_gaussians(xyz: np.ndarray, rgb: np.ndarray, normals: np.ndarray, sh_degree: int = 3) -> GaussianPly:
-    """3DGS initialisation from coloured points (see the module docstring)."""
-    from scipy.spatial import cKDTree
-
-    n = len(xyz)
-    k = min(3, n - 1)
-    dist, _ = cKDTree(xyz).query(xyz, k=k + 1)  # first neighbour is the point itself
-    mean_dist = np.maximum(dist[:, 1:].mean(axis=1), 1e-7)
-    n_rest = (sh_degree + 1) ** 2 - 1
-    logit = np.log(INITIAL_OPACITY / (1 - INITIAL_OPACITY))
-    return GaussianPly(
-        means=xyz.astype(np.float32),
-        normals=normals.astype(np.float32),
-        sh_dc=rgb_to_sh_dc(rgb).astype(np.float32),
-        sh_rest=np.zeros((n, n_rest, 3), np.float32),
-        opacity_logits=np.full(n, logit, np.float32),
-        log_scales=np.repeat(np.log(mean_dist)[:, None], 3, axis=1).astype(np.float32),
-        quats=np.tile(np.array([1, 0, 0, 0], np.float32), (n, 1)),
-    )

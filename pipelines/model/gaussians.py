@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..io.ply import SH_C0, GaussianPly
+from ..io.ply import SH_C0, GaussianPly, rgb_to_sh_dc
 
 MAX_SH_DEGREE = 3
 PARAM_NAMES = ("means", "sh_dc", "sh_rest", "opacity_logits", "log_scales", "quats")
@@ -130,3 +130,28 @@ def opacity(params: dict[str, Tensor]) -> Tensor:  # [N]
 
 def scales(params: dict[str, Tensor]) -> Tensor:  # [N, 3]
     return torch.exp(params["log_scales"])
+
+
+INITIAL_OPACITY = 0.1  # of every seed Gaussian (3DGS)
+
+
+def initial_gaussians(xyz: np.ndarray, rgb: np.ndarray, normals: np.ndarray, sh_degree: int = 3) -> GaussianPly:
+    """3DGS initialisation from coloured points: one Gaussian per point, isotropic with the scale of the mean
+    distance to its 3 nearest neighbours, opacity INITIAL_OPACITY, the colour in the DC term (`seed` documents it)."""
+    from scipy.spatial import cKDTree
+
+    n = len(xyz)
+    k = min(3, n - 1)
+    dist, _ = cKDTree(xyz).query(xyz, k=k + 1)  # first neighbour is the point itself
+    mean_dist = np.maximum(dist[:, 1:].mean(axis=1), 1e-7)
+    n_rest = (sh_degree + 1) ** 2 - 1
+    logit = np.log(INITIAL_OPACITY / (1 - INITIAL_OPACITY))
+    return GaussianPly(
+        means=xyz.astype(np.float32),
+        normals=normals.astype(np.float32),
+        sh_dc=rgb_to_sh_dc(rgb).astype(np.float32),
+        sh_rest=np.zeros((n, n_rest, 3), np.float32),
+        opacity_logits=np.full(n, logit, np.float32),
+        log_scales=np.repeat(np.log(mean_dist)[:, None], 3, axis=1).astype(np.float32),
+        quats=np.tile(np.array([1, 0, 0, 0], np.float32), (n, 1)),
+    )

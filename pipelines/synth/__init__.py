@@ -8,6 +8,7 @@ The pieces, each a plain module of pure functions and frozen dataclasses:
     media.py       clear air, height fog with single-scattered sunlight, and the SeaThru water model
     render.py      one view: observed image I, clean radiance J, z-depth, transmittance
     colmap_text.py the COLMAP text model (cameras.txt, images.txt, points3D.txt) with exact tracks
+    splats.py      the quickest scene: random Gaussians on a ring of cameras, written as a workspace
 
 World frame: z up, ground at z = 0, lengths in scene units.
 """
