@@ -20,6 +20,13 @@ and rises by one every ``sh_degree_interval`` steps. The loop knows no model by 
 training views through ``model.attach`` and adds its logged values (``model.log_values``) and files
 (``model.artifacts``, e.g. ``medium.json``) through the model interface.
 
+Batches and ranks: a step draws ``batch_size`` × ranks views from the sampler (the same draw on every rank);
+each rank renders its ``batch_size`` of them one at a time, adding the gradient of loss / (views in the
+step). The gradients, the density statistics and the model's per-view caches are then summed (merged) over
+the ranks (``common.distributed``: gloo on the CPU, NCCL on CUDA, under torchrun or ``--devices N``), so
+that every rank takes the same step and holds the same parameters. Rank 0 alone writes; the number of
+ranks is not part of the config, so a checkpoint resumes with any number.
+
 Early stopping (``patience`` > 0, by default from 5000 steps on): ``val_views`` training views are held out
 of training, and the run stops, as if finished, when their photometric loss has not improved for
 ``patience`` checks after density control; the manifest's result records where and why.
