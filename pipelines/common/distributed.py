@@ -73,7 +73,7 @@ class World:
         return tensor
 
     def barrier(self, what: str = "barrier") -> None:
-        """Wait for every rank (as an all-reduce of one number: gloo's barrier ignores the timeout)."""
+        """Wait for every rank: an all-reduce of one number, under the same guard and timeout as the others."""
         if self.distributed:
             self.all_reduce_(torch.zeros(1, device=self.device), what=what)
 
