@@ -666,13 +666,7 @@ def _train_step(cfg: TrainConfig, s: _Session, step: int, images, cameras,
         loss = mse(render.rgb, target)
         terms = {name: (1.0, mse(pred, target)) for name, pred in render.aux.items()}
         extra: dict[str, float] = {}
-        if terms:
-            extra["loss_photo"] = float(loss.detach())
-        for name, (weight, value) in terms.items():
-            loss = loss + weight * value
-            extra[f"loss_{name}"] = float(value.detach())
-        if cfg.fail_at_step is not None and step == cfg.fail_at_step:
-            loss = loss * float("nan")
+        loss = _with_terms(cfg, step, loss, terms, extra)
         loss_value = float(loss.detach())
         if not math.isfinite(loss_value):
             return loss_value, float("nan"), extra
@@ -705,14 +699,7 @@ def _train_step(cfg: TrainConfig, s: _Session, step: int, images, cameras,
         extra = {}
         if render.transmission is not None:
             extra["mean_transmission"] = float(render.transmission.detach().mean())
-        terms = s.model.regularizers(render, index)
-        if terms:
-            extra["loss_photo"] = float(loss.detach())
-        for name, (weight, value) in terms.items():
-            loss = loss + weight * value
-            extra[f"loss_{name}"] = float(value.detach())  # unweighted; the weights are in the manifest
-        if cfg.fail_at_step is not None and step == cfg.fail_at_step:
-            loss = loss * float("nan")
+        loss = _with_terms(cfg, step, loss, s.model.regularizers(render, index), extra)
         value = float(loss.detach())
         for key, v in extra.items():
             sums[key] = sums.get(key, 0.0) + v
@@ -736,7 +723,7 @@ def _train_step(cfg: TrainConfig, s: _Session, step: int, images, cameras,
         world.all_reduce_(summary, what=f"the loss of step {step}")
         loss_sum, psnr_sum, failed = float(summary[0]), float(summary[1]), int(summary[2])
         sums = dict(zip(keys, summary[3:].tolist()))
-    extra = {k: v / total if total > 1 else v for k, v in sums.items()}
+    extra = {k: v / total for k, v in sums.items()}  # x / 1 is x exactly: one-view steps are unchanged
     if failed:
         s.optimizer.zero_grad(set_to_none=True)
         return float("nan"), float("nan"), extra
@@ -762,7 +749,21 @@ def _train_step(cfg: TrainConfig, s: _Session, step: int, images, cameras,
         if s.model.num_gaussians == 0:
             raise UserError(f"density control pruned every Gaussian at step {step} ({done}); "
                             "raise --prune-opacity or use --no-densify")
-    return (loss_sum / total if total > 1 else loss_sum), (psnr_sum / total if total > 1 else psnr_sum), extra
+    return loss_sum / total, psnr_sum / total, extra
+
+
+def _with_terms(cfg: TrainConfig, step: int, loss: torch.Tensor, terms: dict[str, tuple[float, torch.Tensor]],
+                extra: dict[str, float]) -> torch.Tensor:
+    """The photometric ``loss`` plus weight × value of each of the model's ``terms``, logging each value
+    unweighted in ``extra`` (the weights are in the manifest); NaN at ``cfg.fail_at_step`` (a test hook)."""
+    if terms:
+        extra["loss_photo"] = float(loss.detach())
+    for name, (weight, value) in terms.items():
+        loss = loss + weight * value
+        extra[f"loss_{name}"] = float(value.detach())
+    if cfg.fail_at_step is not None and step == cfg.fail_at_step:
+        loss = loss * float("nan")
+    return loss
 
 
 def _parameters(optimizer: torch.optim.Optimizer) -> list[torch.Tensor]:
@@ -941,7 +942,7 @@ def training_device(backend: str) -> torch.device:
 
 
 def _finite_params(optimizer: torch.optim.Optimizer) -> bool:
-    return all(bool(torch.isfinite(p).all()) for group in optimizer.param_groups for p in group["params"])
+    return all(bool(torch.isfinite(p).all()) for p in _parameters(optimizer))
 
 
 def _seed_everything(seed: int) -> None:

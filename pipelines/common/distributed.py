@@ -91,9 +91,8 @@ class World:
         try:
             fn()
         except Exception as exc:  # gloo: RuntimeError / DistBackendError; NCCL: DistError subclasses
-            first = next((line.strip() for line in str(exc).splitlines() if line.strip()), type(exc).__name__)
             raise RankLost(f"rank {self.rank} of {self.size}: {what} failed, another rank died, hung for more "
-                           f"than --dist-timeout {self.timeout_s:g} s or left ({first[:200]})") from None
+                           f"than --dist-timeout {self.timeout_s:g} s or left ({_first_line(exc)})") from None
 
     def close(self) -> None:
         if self.distributed:
@@ -101,6 +100,11 @@ class World:
 
             if dist.is_initialized():
                 dist.destroy_process_group()
+
+
+def _first_line(exc: Exception) -> str:
+    """The first non-empty line of a backend's (often many-line) error, at most 200 characters."""
+    return next((line.strip() for line in str(exc).splitlines() if line.strip()), type(exc).__name__)[:200]
 
 
 def env_world() -> tuple[int, int, int]:
@@ -136,8 +140,7 @@ def init_world(device_type: str, timeout_s: float = DEFAULT_TIMEOUT_S) -> World:
     try:
         dist.init_process_group(backend=backend, timeout=timedelta(seconds=float(timeout_s)))
     except Exception as exc:
-        first = next((line.strip() for line in str(exc).splitlines() if line.strip()), type(exc).__name__)
-        raise RankLost(f"rank {rank} of {size}: could not join the process group ({first[:200]})") from None
+        raise RankLost(f"rank {rank} of {size}: could not join the process group ({_first_line(exc)})") from None
     world.backend = backend
     return world
 

@@ -144,12 +144,12 @@ class DensityStrategy:
             means2d.retain_grad()
 
     @torch.no_grad()
-    def step_post_backward(self, step: int, means2d: Tensor, radii: Tensor, width: int, height: int,
-                           grad_scale: float = 1.0) -> None:
-        """Accumulate view-space gradient norms and the largest screen radius of visible Gaussians."""
+    def step_post_backward(self, step: int, means2d: Tensor, radii: Tensor, width: int, height: int) -> None:
+        """Accumulate view-space gradient norms and the largest screen radius of visible Gaussians (one view;
+        for several, sum their ``view_statistics`` and ``add_statistics`` once, as the train loop does)."""
         if not self.cfg.collects_stats(step):
             return
-        self.add_statistics(*self.view_statistics(means2d, radii, width, height, grad_scale))
+        self.add_statistics(*self.view_statistics(means2d, radii, width, height))
 
     @torch.no_grad()
     def view_statistics(self, means2d: Tensor, radii: Tensor, width: int, height: int,
