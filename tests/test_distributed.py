@@ -300,6 +300,9 @@ def test_bad_batch_options_are_refused_before_anything_is_written(scene, tmp_pat
         lines = [line for line in done.stderr.splitlines() if line.strip()]
         assert len(lines) == 1 and fragment in lines[0], done.stderr
     assert not (work / "train").exists()
+    missing = _train(tmp_path / "nothing", "--devices", "2", timeout=120)
+    lines = [line for line in missing.stderr.splitlines() if line.strip()]
+    assert missing.returncode == 2 and len(lines) == 1 and "no finished calibrate stage" in lines[0], missing.stderr
     under = _train(work, "--devices", "2", "--max-steps", "5", timeout=120, WORLD_SIZE="2", RANK="0",
                    LOCAL_RANK="0", MASTER_ADDR="127.0.0.1", MASTER_PORT="1")
     assert under.returncode == 2 and "under torchrun leave it out" in under.stderr

@@ -152,6 +152,10 @@ def _launch(devices: int, cfg) -> None:
 
     if env_world()[1] > 1:
         raise UserError("--devices starts the ranks itself; under torchrun leave it out (--nproc-per-node sets them)")
+    from pipelines.common.stage import require_done
+
+    for stage in ("calibrate", "seed"):  # what every rank would refuse, said once before any rank starts
+        require_done(cfg.work / stage, stage)
     device = training_device(cfg.backend)
     if device.type == "cuda":
         import torch
