@@ -42,16 +42,17 @@ from bench_train import import_scene  # noqa: E402  (calibrate --colmap + seed, 
 
 
 def train_and_score(work: Path, scene: Path, model: str, medium: str | None, steps: int, seed: int,
-                    threads: int, consistency=None) -> dict:
+                    threads: int, terms: dict | None = None) -> dict:
     from pipelines.evaluate import score_run
-    from pipelines.model.hybrid import MediumConfig
     from pipelines.train import TrainConfig, load_run, run, sh_degree_at
+    from pipelines.train.config import model_spec
 
-    medium_cfg = MediumConfig(kind=medium) if medium else None
+    options = model_spec(model).default_options("cpu")
+    if options is not None:  # the medium, and full's term weights
+        options = options.updated({"kind": medium, **((terms or {}) if model == "full" else {})})
     t0 = time.perf_counter()
     run_dir = run(TrainConfig(work=work, model=model, run_name=model, max_steps=steps, seed=seed, backend="cpu",
-                              num_threads=threads, eval_every=0, checkpoint_every=steps, medium=medium_cfg,
-                              consistency=consistency if model == "full" else None))
+                              num_threads=threads, eval_every=0, checkpoint_every=steps, model_options=options))
     wall = time.perf_counter() - t0
     trained, dataset, cfg, step = load_run(run_dir)
     degree = sh_degree_at(step, cfg.sh_degree_interval, cfg.max_sh_degree)
@@ -59,7 +60,7 @@ def train_and_score(work: Path, scene: Path, model: str, medium: str | None, ste
     manifest = json.loads((run_dir / "manifest.json").read_text())
     return {"bench": "quality", "scene": scene.name, "model": model, "medium": medium, "steps": steps, "seed": seed,
             "threads": threads, "train_wall_s": round(wall, 1),
-            "consistency": manifest["config"].get("consistency"), "num_gaussians": manifest["result"]["num_gaussians"],
+            "model_options": manifest["config"].get("model_options"), "num_gaussians": manifest["result"]["num_gaussians"],
             **{k: (float(f"{v:.5g}") if isinstance(v, float) else v) for k, v in scores.items()}}
 
 
@@ -133,9 +134,7 @@ def main() -> None:
         return
     args.models = args.models if args.models is not None else "3dgs,hybrid,full"
     args.steps = args.steps if args.steps is not None else 2000
-    from pipelines.model.full import ConsistencyConfig
-
-    consistency = ConsistencyConfig(lambda_hl=args.lambda_hl, lambda_mf=args.lambda_mf, lambda_fr=args.lambda_fr)
+    terms = {"lambda_hl": args.lambda_hl, "lambda_mf": args.lambda_mf, "lambda_fr": args.lambda_fr}
     for name in args.scenes.split(","):
         scene = REPO / "sample_data" / name
         with tempfile.TemporaryDirectory() as tmp:
@@ -144,7 +143,7 @@ def main() -> None:
             for model in args.models.split(","):
                 medium = None if model == "3dgs" else MEDIUM[name]
                 rows[model] = train_and_score(work, scene, model, medium, args.steps, args.seed, args.threads,
-                                              consistency)
+                                              terms)
                 print(json.dumps(rows[model]), flush=True)
         for bench, (ref, new), bars in (("quality_summary", ("3dgs", "hybrid"), medium_bars),
                                         ("consistency_summary", ("hybrid", "full"), consistency_bars)):

@@ -53,7 +53,8 @@ def rate(fn, views, repeats: int) -> float:
 
 
 def measure(model, dataset, step: int, cfg, device: torch.device, backend: str, repeats: int) -> list[dict]:
-    from pipelines.model.registry import GaussianSplatModel, camera_from_view
+    from pipelines.model.splat import GaussianSplatModel
+    from pipelines.scene.views import camera_from_view
     from pipelines.render import _render_view
     from pipelines.train import sh_degree_at
 

@@ -48,8 +48,9 @@ def import_scene(scene: Path, work: Path) -> Path:
 def raster_reference(work: Path, backend: str, reps: int = 20) -> float:
     """Forward+backward of the rasterizer alone on the seed Gaussians, iterations/s over the train views."""
     from pipelines.io.ply import read_gaussian_ply
-    from pipelines.model.registry import build_3dgs, camera_from_view
+    from pipelines.model.splat import build_3dgs
     from pipelines.scene.dataset import load_dataset
+    from pipelines.scene.views import camera_from_view
     from pipelines.train import TrainConfig, resolve
 
     cfg = resolve(TrainConfig(work=work))

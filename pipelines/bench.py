@@ -31,21 +31,21 @@ from . import __version__
 from .common import atomic
 from .common.console import console, info, warn
 from .common.errors import UserError
+from .common.media import MEDIA
 from .common.stage import MANIFEST, read_manifest
 from .io.tables import BENCH_KEYS, build_tables, cells, display_name, html_page, markdown, ordered_keys
 from .render import PATHS
 
-# bench key → (train --model, the ConsistencyConfig switches turned off)
-TRAIN_MODELS: dict[str, tuple[str, tuple[str, ...]]] = {
-    "nerf": ("nerf", ()),
-    "3dgs": ("3dgs", ()),
-    "hybrid": ("hybrid", ()),
-    "full": ("full", ()),
-    "full-no-hl": ("full", ("haze_lines",)),
-    "full-no-mf": ("full", ("microflake",)),
-    "full-no-fr": ("full", ("frequency",)),
+# bench key → (train --model, the model options it sets: full with one consistency term off)
+TRAIN_MODELS: dict[str, tuple[str, dict[str, Any]]] = {
+    "nerf": ("nerf", {}),
+    "3dgs": ("3dgs", {}),
+    "hybrid": ("hybrid", {}),
+    "full": ("full", {}),
+    "full-no-hl": ("full", {"haze_lines": False}),
+    "full-no-mf": ("full", {"microflake": False}),
+    "full-no-fr": ("full", {"frequency": False}),
 }
-MEDIA = ("fog", "water")
 TABLES_JSON = "tables.json"
 REPORT = "report.html"
 
@@ -102,10 +102,10 @@ def check_models(models) -> tuple[str, ...]:
     """The bench keys asked for, in the bench's order; a one-line UserError for an empty list, a key the
     bench does not know, or one whose train model this build lacks (looked up now, not at import).
     ``None``: all seven, less (with a warning) those whose train model this build lacks."""
-    from .model.registry import MODELS
+    from .model.registry import SPECS
 
     if models is None:
-        lacking = [k for k in BENCH_KEYS if TRAIN_MODELS[k][0] not in MODELS]
+        lacking = [k for k in BENCH_KEYS if TRAIN_MODELS[k][0] not in SPECS]
         if lacking:
             warn(f"bench: leaving out {', '.join(lacking)}: this build has no such train model")
         models = [k for k in BENCH_KEYS if k not in lacking]
@@ -115,10 +115,10 @@ def check_models(models) -> tuple[str, ...]:
     unknown = [k for k in keys if k not in TRAIN_MODELS]
     if unknown:
         raise UserError(f"unknown bench model {unknown[0]!r}; choose from {', '.join(BENCH_KEYS)}")
-    missing = [k for k in keys if TRAIN_MODELS[k][0] not in MODELS]
+    missing = [k for k in keys if TRAIN_MODELS[k][0] not in SPECS]
     if missing:
         raise UserError(f"bench model {missing[0]!r} needs train model {TRAIN_MODELS[missing[0]][0]!r}, which this "
-                        f"build does not have (it has {', '.join(sorted(MODELS))}); leave it out of --models")
+                        f"build does not have (it has {', '.join(sorted(SPECS))}); leave it out of --models")
     return tuple(ordered_keys(keys))
 
 
@@ -134,8 +134,8 @@ def _default_medium(scene: Path) -> str:
 def resolve(cfg: BenchConfig) -> Resolved:
     """Everything checked before any stage runs (so that bad input leaves nothing behind)."""
     from .io.images import list_images
-    from .train import resolve as train_resolve
-    from .train import training_device
+    from .train.config import resolve as train_resolve
+    from .train.config import training_device
 
     models = check_models(cfg.models)
     images, colmap = scene_inputs(cfg.scene)
@@ -157,10 +157,10 @@ def resolve(cfg: BenchConfig) -> Resolved:
     device = training_device(cfg.backend)
     train, steps = {}, []
     for key in models:
-        tcfg = train_config(cfg, key, medium)
-        if cfg.train_options is not None:
-            tcfg = cfg.train_options(tcfg)
+        tcfg = train_config(cfg, key, medium, device.type)
         try:
+            if cfg.train_options is not None:
+                tcfg = cfg.train_options(tcfg)
             steps.append(train_resolve(tcfg).max_steps)
         except UserError as exc:
             extra = " (--train-args go to every model)" if cfg.train_options is not None else ""
@@ -170,20 +170,20 @@ def resolve(cfg: BenchConfig) -> Resolved:
                     steps=steps[0])
 
 
-def train_config(cfg: BenchConfig, key: str, medium: str):
-    """The TrainConfig of bench model ``key`` (what `scatter-recon train` gets from the same options)."""
-    from .model.full import ConsistencyConfig
-    from .model.hybrid import MediumConfig
-    from .model.registry import CONSISTENCY_MODELS, MEDIUM_MODELS
-    from .train import TrainConfig
+def train_config(cfg: BenchConfig, key: str, medium: str, device_type: str = "cpu"):
+    """The TrainConfig of bench model ``key`` (what `scatter-recon train` gets from the same options): the
+    model's default options for the device, its medium, and what the key turns off."""
+    from .train.config import TrainConfig, model_spec
 
-    model, off = TRAIN_MODELS[key]
+    model, overrides = TRAIN_MODELS[key]
+    spec = model_spec(model)
+    options = spec.default_options(device_type)
+    if options is not None:
+        options = options.updated({**({"kind": medium} if spec.has_medium else {}), **overrides})
     previous = read_manifest(Path(cfg.work) / "train" / key) or {}
     return TrainConfig(
         work=Path(cfg.work), model=model, run_name=key, max_steps=cfg.steps, seed=cfg.seed, backend=cfg.backend,
-        downscale=cfg.downscale, num_threads=cfg.num_threads,
-        medium=MediumConfig(kind=medium) if model in MEDIUM_MODELS else None,
-        consistency=ConsistencyConfig(**{name: False for name in off}) if model in CONSISTENCY_MODELS else None,
+        downscale=cfg.downscale, num_threads=cfg.num_threads, model_options=options,
         resume=previous.get("status") in ("running", "interrupted"),  # as `run` does: pick up where it stopped
     )
 
@@ -217,7 +217,7 @@ def _run(cfg: BenchConfig) -> Path:
     from .render import run as render
     from .seed import SeedConfig
     from .seed import run as seed
-    from .train import run as train
+    from .train.loop import run as train
 
     res = resolve(cfg)
     work = Path(cfg.work)

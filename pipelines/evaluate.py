@@ -39,7 +39,7 @@ import torch
 from .common.console import info, warn
 from .common.errors import UserError
 from .common.stage import StageContext, run_stage
-from .common.workspace import default_gt_dir, find_run
+from .common.workspace import default_gt_dir
 
 PSNR_CAP = 100.0  # dB: the PSNR of an MSE of 1e-10 and below
 METRIC_KEYS = ("psnr", "ssim", "lpips", "delta_psnr", "psnr_std", "color_var", "depth_var", "anchors",
@@ -94,7 +94,7 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
     from .metrics.consistency import backproject, color_variance, delta_psnr, depth_variance
     from .metrics.groundtruth import read_gt_airlight, read_gt_clean, read_gt_depth
     from .metrics.lpips import MIN_SIDE as LPIPS_MIN_SIDE  # AlexNet's pooling leaves nothing of less
-    from .model.registry import camera_from_view
+    from .scene.views import camera_from_view
 
     device = model.device
     test = list(dataset.split("test") if test_indices is None else test_indices)
@@ -236,8 +236,8 @@ def _finite(value: float) -> float | None:
 def run(cfg: EvalConfig) -> Path:
     from dataclasses import replace
 
-    from .common.checkpoint import latest_checkpoint
-    from .train import CKPT_DIR, training_device
+    from .train.config import training_device
+    from .train.runs import find_run, run_checkpoint
 
     work = Path(cfg.work)
     run_dir = find_run(work, cfg.run_name)
@@ -250,7 +250,7 @@ def run(cfg: EvalConfig) -> Path:
     if gt is not None and not gt.is_dir():
         raise UserError("ground-truth folder not found", gt)
     device = training_device(cfg.backend)
-    inputs = {"checkpoint": latest_checkpoint(run_dir / CKPT_DIR), "sparse": work / "calibrate" / "sparse",
+    inputs = {"checkpoint": run_checkpoint(run_dir), "sparse": work / "calibrate" / "sparse",
               "images": work / "calibrate" / "images", "gt": gt}
 
     def body(ctx: StageContext) -> None:
@@ -277,7 +277,8 @@ def _evaluate(cfg: EvalConfig, run_dir: Path, device: torch.device, ctx: StageCo
     from .io import maps
     from .io.report import write_report
     from .render import depth_range
-    from .train import METRICS, load_run, sh_degree_at
+    from .train.config import sh_degree_at
+    from .train.runs import METRICS, load_run
 
     model, dataset, tcfg, step = load_run(run_dir, device)
     if cfg.gt is not None:

@@ -31,7 +31,6 @@ import torch
 from .common.console import info, progress
 from .common.errors import UserError
 from .common.stage import StageContext, run_stage
-from .common.workspace import find_run
 
 SPLITS = ("test", "train", "all")
 PATHS = ("orbit", "interp", "none")
@@ -64,15 +63,15 @@ def _check(cfg: RenderConfig) -> None:
 def run(cfg: RenderConfig) -> Path:
     from dataclasses import replace
 
-    from .common.checkpoint import latest_checkpoint
-    from .train import CKPT_DIR, training_device
+    from .train.config import training_device
+    from .train.runs import find_run, run_checkpoint
 
     _check(cfg)
     work = Path(cfg.work)
     run_dir = find_run(work, cfg.run_name)
     cfg = replace(cfg, run_name=run_dir.name)
     device = training_device(cfg.backend)
-    inputs = {"checkpoint": latest_checkpoint(run_dir / CKPT_DIR), "sparse": work / "calibrate" / "sparse"}
+    inputs = {"checkpoint": run_checkpoint(run_dir), "sparse": work / "calibrate" / "sparse"}
     if inputs["checkpoint"] is None:
         raise UserError("the run has no checkpoint to render", run_dir)
     stage_dir = work / "render" / cfg.run_name
@@ -86,7 +85,8 @@ def run(cfg: RenderConfig) -> Path:
 def _render_all(cfg: RenderConfig, run_dir: Path, device: torch.device, ctx: StageContext) -> None:
     from .io import maps
     from .io.ply import write_gaussian_ply
-    from .train import load_run, sh_degree_at
+    from .train.config import sh_degree_at
+    from .train.runs import load_run
 
     model, dataset, tcfg, step = load_run(run_dir, device, load_images=False)
     degree = sh_degree_at(step, tcfg.sh_degree_interval, tcfg.max_sh_degree)
@@ -154,7 +154,7 @@ def _render_all(cfg: RenderConfig, run_dir: Path, device: torch.device, ctx: Sta
 @torch.no_grad()
 def _render_view(model, view, sh_degree: int, backend: str, device: torch.device) -> dict[str, np.ndarray]:
     """The components of one view as numpy arrays (images clamped to [0, 1])."""
-    from .model.registry import camera_from_view
+    from .scene.views import camera_from_view
 
     render = model.render(camera_from_view(view, device), sh_degree=sh_degree, backend=backend, components=True)
     if device.type == "cuda":

@@ -117,8 +117,29 @@ for _name in COMMANDS:
 
 
 def main() -> None:
+    if os.environ.get("WORLD_SIZE", "1") not in ("", "1"):
+        _main_rank()
     cli(obj={})
 
+
+def _main_rank() -> None:
+    """A rank of a distributed run that finished ends without interpreter shutdown. gloo's worker threads
+    may still be destroying the last collective's work, whose tensors need the GIL to be freed; once the
+    interpreter is finalising, CPython ends such a thread with pthread_exit, whose unwinding through a C++
+    destructor aborts the rank (SIGABRT, "terminate called without an active exception", after "train:
+    done": seen about once in ten 2-rank runs). Every file of the run is written and closed by then, so the
+    rank flushes its output and leaves. A rank that failed exits the usual way, so that torchrun still sees
+    the rank that failed first as the first failure (a quick exit here would race it)."""
+    try:
+        cli(obj={})
+        code = 0
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+        if code != 0:
+            raise
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 if __name__ == "__main__":
     main()

@@ -6,6 +6,9 @@ from pathlib import Path
 
 import click
 
+from pipelines.common.media import MEDIA
+from pipelines.raster.api import BACKENDS
+
 force_opt = click.option(
     "--force", is_flag=True, help="Re-run the stage even if its inputs and config are unchanged."
 )
@@ -13,20 +16,19 @@ overwrite_opt = click.option(
     "--overwrite", is_flag=True, help="Replace an existing output folder."
 )
 seed_opt = click.option("--seed", type=int, default=0, show_default=True, help="Random seed (recorded).")
-backend_opt = click.option(
-    "--backend",
-    type=click.Choice(["auto", "cpu", "cuda"]),
-    default="auto",
-    show_default=True,
-    help="Rasterizer: native CPU kernel, gsplat on CUDA, or auto (CUDA when present).",
-)
-raster_backend_opt = click.option(
-    "--backend",
-    type=click.Choice(["auto", "cpu", "torch", "cuda"]),
-    default="auto",
-    show_default=True,
-    help="Rasterizer: native CPU kernel, plain-torch twin (slow), gsplat on CUDA, or auto (as for train).",
-)
+
+
+def backend_opt(help: str = "Rasterizer: native CPU kernel, plain-torch twin (slow), gsplat on CUDA, or auto "
+                            "(CUDA when present)."):
+    return click.option("--backend", type=click.Choice(BACKENDS), default="auto", show_default=True, help=help)
+
+
+def medium_opt(help: str, default: str | None = None):
+    """``--medium fog|water`` (passed to the command as ``medium_kind``)."""
+    return click.option("--medium", "medium_kind", type=click.Choice(MEDIA), default=default,
+                        show_default=default is not None, help=help)
+
+
 trained_run_opt = click.option(
     "--run", "run_name", default=None, metavar="NAME",
     help="Train run WORK/train/NAME (default: the only, or newest finished, run).",

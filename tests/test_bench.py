@@ -221,34 +221,35 @@ def test_train_args_give_the_config_train_would_get(tmp_path):
     extra options land on top; one a model cannot take stops the bench before anything runs."""
     from pipelines.bench import TRAIN_MODELS, BenchConfig, resolve, train_config
     from pipelines.common.errors import UserError
-    from pipelines.model.registry import MEDIUM_MODELS, MODELS
+    from pipelines.model.registry import SPECS
     from pipelines.train import comparable_config
     from pipelines.train import resolve as train_resolve
     from scattercli.commands.bench import train_options
 
     cfg = BenchConfig(scene=tmp_path, work=tmp_path / "out", steps=40, seed=3, backend=BACKEND, num_threads=1)
-    keys = [k for k, (model, _) in TRAIN_MODELS.items() if model in MODELS]
+    keys = [k for k, (model, _) in TRAIN_MODELS.items() if model in SPECS]
     assert {"3dgs", "hybrid", "full", "full-no-hl", "full-no-mf", "full-no-fr"} <= set(keys)
     plain, extra = train_options(""), train_options("--eval-every 0 --medium-grid 8")
     for key in keys:
         own = train_config(cfg, key, "water")
         want = comparable_config(train_resolve(own))
         assert comparable_config(train_resolve(plain(own))) == want, key
-        if own.model in MEDIUM_MODELS:
+        if SPECS[own.model].has_medium:
+            assert want["model_options"]["kind"] == "water"
             got = comparable_config(train_resolve(extra(own)))
-            assert (got["eval_every"], got["medium"]["resolution"]) == (0, 8)
-            assert (want["eval_every"], want["medium"]["resolution"]) == (1000, 32)
-            want["eval_every"], want["medium"]["resolution"] = 0, 8
+            assert (got["eval_every"], got["model_options"]["resolution"]) == (0, 8)
+            assert (want["eval_every"], want["model_options"]["resolution"]) == (1000, 32)
+            want["eval_every"], want["model_options"]["resolution"] = 0, 8
             assert got == want, key
-    assert train_resolve(train_config(cfg, "full-no-mf", "water")).consistency.microflake is False
-    assert train_resolve(train_config(cfg, "full-no-mf", "water")).consistency.haze_lines is True
+    assert train_resolve(train_config(cfg, "full-no-mf", "water")).model_options.microflake is False
+    assert train_resolve(train_config(cfg, "full-no-mf", "water")).model_options.haze_lines is True
 
     scene = tmp_path / "photos"
     scene.mkdir()
     (scene / "a.png").write_bytes(b"")  # listed, never read: the check comes first
     bad = BenchConfig(scene=scene, work=tmp_path / "out", models=("hybrid", "3dgs"), backend=BACKEND,
                       train_options=extra)
-    with pytest.raises(UserError, match=r"bench model 3dgs: --model 3dgs has no medium.*every model"):
+    with pytest.raises(UserError, match=r"bench model 3dgs: --model 3dgs does not take --medium-grid.*every model"):
         resolve(bad)
     assert not (tmp_path / "out").exists()
 
@@ -278,7 +279,7 @@ def test_a_model_this_build_lacks_is_named(monkeypatch):
     from pipelines.common.errors import UserError
     from pipelines.model import registry
 
-    monkeypatch.delitem(registry.MODELS, "nerf", raising=False)
+    monkeypatch.delitem(registry.SPECS, "nerf", raising=False)
     with pytest.raises(UserError) as exc:
         check_models(("3dgs", "nerf"))
     message = str(exc.value)

@@ -79,7 +79,7 @@ def test_training_without_a_cache_gives_the_same_numbers(scene, tmp_path):
 def test_device_copies_keep_to_their_budget_and_equal_the_host_conversion(scene):
     """The training loop's view of the photos: with copies kept on the device (what it does on CUDA, here on
     the CPU), the same float32 values as converting on the host, and at most the budget held."""
-    from pipelines.train import DeviceImages
+    from pipelines.scene.views import DeviceImages
 
     one = 64 * 48 * 3
     data = load_dataset(scene / "calibrate")

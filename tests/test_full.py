@@ -43,16 +43,18 @@ def tracked_fog(tmp_path_factory) -> Path:
 
 
 def _cfg(work: Path, **kw):
-    from pipelines.model.full import ConsistencyConfig
-    from pipelines.model.hybrid import MediumConfig
+    from pipelines.model.full import FullOptions
+    from pipelines.model.hybrid import HybridOptions
     from pipelines.model.strategy import DensifyConfig
     from pipelines.train import TrainConfig
 
     kw.setdefault("densify", DensifyConfig(refine_start=5, refine_stop=40, refine_every=10, reset_every=25))
     # the medium's start is not under test here; haze-lines' airlight search would take ~6 s per run
-    kw.setdefault("medium", MediumConfig(resolution=8, samples=16, init="default"))
+    medium = dict(resolution=8, samples=16, init="default")
     if kw.get("model", "full") == "full":
-        kw.setdefault("consistency", ConsistencyConfig(hl_batch=64, mf_points=64))
+        kw.setdefault("model_options", FullOptions(**medium, hl_batch=64, mf_points=64))
+    else:
+        kw.setdefault("model_options", HybridOptions(**medium))
     base = dict(work=work, model="full", max_steps=30, checkpoint_every=10, eval_every=0, log_every=5,
                 sh_degree_interval=10, backend=BACKEND)
     base.update(kw)
@@ -71,7 +73,7 @@ def test_full_logs_every_term_and_the_ablations_remove_exactly_one(tracked_fog, 
     work = _copy(tracked_fog, tmp_path)
     full = run(_cfg(work, max_steps=12))
     manifest = json.loads((full / "manifest.json").read_text())
-    terms = manifest["config"]["consistency"]
+    terms = manifest["config"]["model_options"]
     assert (terms["lambda_hl"], terms["lambda_mf"], terms["lambda_fr"]) == (1.0, 0.5, 0.1)
     rows = _rows(full)
     for row in rows:
@@ -83,9 +85,9 @@ def test_full_logs_every_term_and_the_ablations_remove_exactly_one(tracked_fog, 
     expected = last["loss_photo"] + 1e-3 * last["loss_medium_tv"] + last["loss_hl"] + 0.5 * last["loss_mf"] \
         + 0.1 * last["loss_fr"]
     assert abs(last["loss"] - expected) < 1e-5 * max(1.0, expected)
-    base = _cfg(work, max_steps=12).consistency
+    base = _cfg(work, max_steps=12).model_options
     for flag, gone in (("haze_lines", "loss_hl"), ("microflake", "loss_mf"), ("frequency", "loss_fr")):
-        run_dir = run(_cfg(work, max_steps=12, run_name=f"no-{gone}", consistency=replace(base, **{flag: False})))
+        run_dir = run(_cfg(work, max_steps=12, run_name=f"no-{gone}", model_options=replace(base, **{flag: False})))
         for row in _rows(run_dir):
             assert gone not in row
             assert {"loss_hl", "loss_mf", "loss_fr"} - {gone} <= set(row)
@@ -98,8 +100,8 @@ def test_full_with_all_lambdas_zero_is_hybrid_bit_for_bit(tracked_fog, tmp_path)
 
     work = _copy(tracked_fog, tmp_path)
     hybrid = run(_cfg(work, model="hybrid", max_steps=20))
-    zero = replace(_cfg(work).consistency, lambda_hl=0.0, lambda_mf=0.0, lambda_fr=0.0)
-    full = run(_cfg(work, consistency=zero, max_steps=20))
+    zero = replace(_cfg(work).model_options, lambda_hl=0.0, lambda_mf=0.0, lambda_fr=0.0)
+    full = run(_cfg(work, model_options=zero, max_steps=20))
     _assert_same_model(_final(hybrid), _final(full))
     rows_h, rows_f = _rows(hybrid), _rows(full)
     assert [r["loss"] for r in rows_h] == [r["loss"] for r in rows_f]
@@ -129,14 +131,15 @@ def test_haze_line_batch_uses_the_render_for_its_view_and_the_cache_for_the_othe
     """Gradients of L_HL reach the rendered clean image only at this view's anchor pixels; entries of
     views not rendered yet are left out, and after a render the view's entries are cached."""
     from pipelines.io.ply import read_gaussian_ply
-    from pipelines.model.registry import MODELS, camera_from_view
+    from pipelines.model.registry import SPECS
     from pipelines.scene.dataset import load_dataset
+    from pipelines.scene.views import camera_from_view
     from pipelines.train import resolve
 
     cfg = resolve(_cfg(tracked_fog))
     dataset = load_dataset(tracked_fog / "calibrate")
     train = dataset.split("train")
-    model = MODELS["full"](read_gaussian_ply(tracked_fog / "seed" / "gaussians_init.ply"), dataset, cfg)
+    model = SPECS["full"].build(read_gaussian_ply(tracked_fog / "seed" / "gaussians_init.ply"), dataset, cfg)
     model.attach(dataset, train)
     anchors = model.anchors
     assert set(anchors.view.tolist()) <= set(train)  # no test view's photo enters a loss
@@ -182,10 +185,11 @@ def test_depth_cache_decides_in_front_of_the_surface():
 
 
 def test_early_stopping_stops_when_validation_stalls(tracked_fog, tmp_path):
-    from pipelines.model.hybrid import MediumConfig
-    from pipelines.model.registry import GaussianLearningRates
+    from pipelines.model.gaussians import GaussianLearningRates
+    from pipelines.model.hybrid import HybridOptions
     from pipelines.model.strategy import DensifyConfig
-    from pipelines.train import run, validation_views
+    from pipelines.train import run
+    from pipelines.train.validation import validation_views
 
     assert validation_views([1, 2, 3, 4, 5, 6, 7, 9], 2) == [3, 7]
     frozen = GaussianLearningRates(means=1e-12, means_final=1e-12, sh_dc=1e-12, sh_rest=1e-12, opacity=1e-12,
@@ -193,8 +197,8 @@ def test_early_stopping_stops_when_validation_stalls(tracked_fog, tmp_path):
     work = _copy(tracked_fog, tmp_path)
     run_dir = run(_cfg(work, model="hybrid", max_steps=60, patience=2, val_every=5, val_views=2,
                        learning_rates=frozen, densify=DensifyConfig(enabled=False),
-                       medium=MediumConfig(resolution=8, samples=16, init="default", lr=1e-12, lr_final=1e-12,
-                                           scale_lr=1e-12, scale_lr_final=1e-12)))
+                       model_options=HybridOptions(resolution=8, samples=16, init="default", lr=1e-12,
+                                                   lr_final=1e-12, scale_lr=1e-12, scale_lr_final=1e-12)))
     manifest = json.loads((run_dir / "manifest.json").read_text())
     stop = manifest["result"]["early_stopping"]
     assert stop["stopped_at"] == 15 and stop["best_step"] == 5 and manifest["result"]["steps"] == 15
@@ -212,8 +216,9 @@ def test_bf16_medium_matches_fp32_within_bf16_precision(tracked_fog):
     from dataclasses import replace
 
     from pipelines.io.ply import read_gaussian_ply
-    from pipelines.model.registry import MODELS, camera_from_view
+    from pipelines.model.registry import SPECS
     from pipelines.scene.dataset import load_dataset
+    from pipelines.scene.views import camera_from_view
     from pipelines.train import resolve
 
     cfg = resolve(_cfg(tracked_fog, model="hybrid"))
@@ -222,7 +227,8 @@ def test_bf16_medium_matches_fp32_within_bf16_precision(tracked_fog):
     camera = camera_from_view(dataset.views[1])
     renders = {}
     for precision in ("fp32", "bf16"):
-        model = MODELS["hybrid"](init, dataset, replace(cfg, medium=replace(cfg.medium, precision=precision)))
+        model = SPECS["hybrid"].build(init, dataset, replace(cfg, model_options=replace(cfg.model_options,
+                                                                                        precision=precision)))
         assert model.medium_autocast().fast_dtype == torch.bfloat16
         assert model.medium_autocast()._enabled == (precision == "bf16")
         render = model.render(camera, sh_degree=0, backend=BACKEND)
@@ -243,13 +249,14 @@ def test_cli_full_ablation_flags_and_refusals(tracked_fog, tmp_path):
                           env=_env(), capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     manifest = json.loads((work / "train" / "full" / "manifest.json").read_text())
-    assert manifest["config"]["consistency"]["microflake"] is False
-    assert manifest["config"]["consistency"]["lambda_hl"] == 0.5
+    assert manifest["config"]["model_options"]["microflake"] is False
+    assert manifest["config"]["model_options"]["lambda_hl"] == 0.5
     rows = _rows(work / "train" / "full")
     assert all("loss_mf" not in r and "loss_hl" in r for r in rows)
     bad = subprocess.run([*base, "--model", "hybrid", "--no-hl"], env=_env(), capture_output=True, text=True,
                          timeout=300)
-    assert bad.returncode == 2 and "no consistency terms" in bad.stderr and "Traceback" not in bad.stderr
+    assert bad.returncode == 2 and "--model hybrid does not take --no-hl (it applies to full)" in bad.stderr
+    assert "Traceback" not in bad.stderr
     bad = subprocess.run([*base, "--model", "full", "--run", "neg", "--lambda-fr", "-1"], env=_env(),
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "--lambda-fr must be ≥ 0" in bad.stderr

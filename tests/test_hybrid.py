@@ -25,7 +25,7 @@ def foggy_scene(tmp_path_factory) -> Path:
     """test_train's scene, its images re-rendered with a homogeneous fog: I = J t + A (1 − t), t = e^{−σ z}."""
     import cv2
 
-    from pipelines.model.registry import camera_from_view
+    from pipelines.scene.views import camera_from_view
     from pipelines.raster import GaussianParams, rasterize
     from pipelines.scene.dataset import load_dataset
 
@@ -54,12 +54,13 @@ def foggy_scene(tmp_path_factory) -> Path:
 
 
 def _cfg(work: Path, **kw):
-    from pipelines.model.hybrid import MediumConfig
+    from pipelines.model.hybrid import HybridOptions
     from pipelines.model.strategy import DensifyConfig
     from pipelines.train import TrainConfig
 
     kw.setdefault("densify", DensifyConfig(refine_start=5, refine_stop=40, refine_every=10, reset_every=25))
-    kw.setdefault("medium", MediumConfig(resolution=8, samples=16))
+    if kw.get("model", "hybrid") == "hybrid":
+        kw.setdefault("model_options", HybridOptions(resolution=8, samples=16))
     base = dict(work=work, model="hybrid", max_steps=30, checkpoint_every=10, eval_every=15, log_every=5,
                 sh_degree_interval=10, backend=BACKEND)
     base.update(kw)
@@ -85,7 +86,7 @@ def test_hybrid_writes_medium_record_metrics_and_checkpoint(foggy_scene, tmp_pat
     assert run_dir == work / "train" / "hybrid"
     manifest = json.loads((run_dir / "manifest.json").read_text())
     assert manifest["status"] == "done"
-    medium_cfg = manifest["config"]["medium"]
+    medium_cfg = manifest["config"]["model_options"]
     assert medium_cfg["kind"] == "fog" and medium_cfg["tv_weight"] > 0 and medium_cfg["lr"] == 5e-4
     assert manifest["outputs"]["medium"] == "medium.json"
     info = json.loads((run_dir / "medium.json").read_text())
@@ -130,25 +131,28 @@ def test_hybrid_nan_stop_then_resume_equals_uninterrupted(foggy_scene, tmp_path)
 
 
 def test_water_medium_and_exact_evaluation_train(foggy_scene, tmp_path):
-    from pipelines.model.hybrid import MediumConfig
+    from pipelines.model.hybrid import HybridOptions
     from pipelines.train import run
 
     work = _copy_scene(foggy_scene, tmp_path)
-    run_dir = run(_cfg(work, max_steps=10, medium=MediumConfig(kind="water", resolution=6, samples=8,
-                                                                 evaluation="gaussian")))
+    run_dir = run(_cfg(work, max_steps=10, model_options=HybridOptions(kind="water", resolution=6, samples=8,
+                                                                        evaluation="gaussian")))
     info = json.loads((run_dir / "medium.json").read_text())
     assert info["medium"] == "water" and info["init"]["sigma_back"] is not None
     assert _final(run_dir)["medium"]["params"]["grid"].shape[-1] == 16  # σ_D, σ_B, ρ, SGGX
 
 
 def test_medium_options_are_refused_for_3dgs(foggy_scene, tmp_path):
-    from pipelines.model.hybrid import MediumConfig
+    from pipelines.model.full import FullOptions
+    from pipelines.model.hybrid import HybridOptions
     from pipelines.train import run
 
-    with pytest.raises(UserError, match="has no medium"):
-        run(_cfg(_copy_scene(foggy_scene, tmp_path), model="3dgs", medium=MediumConfig()))
+    with pytest.raises(UserError, match="--model 3dgs takes no model options, got HybridOptions"):
+        run(_cfg(_copy_scene(foggy_scene, tmp_path), model="3dgs", model_options=HybridOptions()))
+    with pytest.raises(UserError, match="--model hybrid takes HybridOptions, got FullOptions"):
+        run(_cfg(_copy_scene(foggy_scene, tmp_path / "c"), model_options=FullOptions()))
     with pytest.raises(UserError, match="--medium-eval"):
-        run(_cfg(_copy_scene(foggy_scene, tmp_path / "b"), medium=MediumConfig(evaluation="nope")))
+        run(_cfg(_copy_scene(foggy_scene, tmp_path / "b"), model_options=HybridOptions(evaluation="nope")))
 
 
 def test_cli_trains_hybrid_water_and_rejects_medium_for_3dgs(foggy_scene, tmp_path):
@@ -160,7 +164,8 @@ def test_cli_trains_hybrid_water_and_rejects_medium_for_3dgs(foggy_scene, tmp_pa
     assert done.returncode == 0, done.stderr
     assert json.loads((work / "train" / "hybrid" / "medium.json").read_text())["medium"] == "water"
     bad = subprocess.run([*base, "--model", "3dgs"], env=_env(), capture_output=True, text=True, timeout=300)
-    assert bad.returncode == 2 and "has no medium" in bad.stderr and "Traceback" not in bad.stderr
+    assert bad.returncode == 2 and "--model 3dgs does not take --medium-grid (it applies to hybrid, full)" in bad.stderr
+    assert "Traceback" not in bad.stderr
 
 
 @pytest.fixture(scope="module")

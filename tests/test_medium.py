@@ -76,8 +76,8 @@ def test_homogeneous_medium_is_the_closed_form_per_gaussian():
 @pytest.mark.parametrize("evaluation", ["gaussian", "frustum"])
 def test_hybrid_render_reduces_to_the_closed_form_image(evaluation):
     """I = Σ T_i α_i (τ_i c_i + (1 − τ_i) A) + T_N A, with τ_i = e^{−σ s_i} computed here by hand."""
-    from pipelines.model.hybrid import HybridModel, MediumConfig
-    from pipelines.model.registry import GaussianLearningRates
+    from pipelines.model.gaussians import GaussianLearningRates
+    from pipelines.model.hybrid import HybridModel, HybridOptions
 
     params, colors = _gaussians()
     cam = _camera()
@@ -86,7 +86,7 @@ def test_hybrid_render_reduces_to_the_closed_form_image(evaluation):
            "sh_rest": torch.zeros(len(colors), 15, 3), "opacity_logits": torch.logit(params.opacities),
            "log_scales": params.scales.log(), "quats": params.quats}
     model = HybridModel(raw, 4.0, GaussianLearningRates(), field,
-                        MediumConfig(evaluation=evaluation, samples=64, far_factor=100.0), MediumInit(AIRLIGHT, (SIGMA,) * 3))
+                        HybridOptions(evaluation=evaluation, samples=64, far_factor=100.0), MediumInit(AIRLIGHT, (SIGMA,) * 3))
     with torch.no_grad():
         render = model.render(cam, sh_degree=0, backend=BACKEND, components=True)
         dist = (params.means - torch.tensor([0.0, 0.0, -4.0])).norm(dim=-1, keepdim=True)

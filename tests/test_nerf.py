@@ -153,7 +153,7 @@ def test_nerf_learns_the_sample_scene(trained):
     coarse = [r["loss_coarse"] for r in rows]
     assert coarse[-1] < coarse[0]  # the coarse network learns too (its loss is logged)
     manifest = json.loads((trained / "manifest.json").read_text())
-    assert manifest["status"] == "done" and manifest["config"]["nerf"]["ray_batch"] == 256
+    assert manifest["status"] == "done" and manifest["config"]["model_options"]["ray_batch"] == 256
     assert manifest["config"]["densify"]["enabled"] is False  # no Gaussians, no density control
     assert "point_cloud" not in manifest["outputs"] and not (trained / "point_cloud.ply").exists()
     ckpt = load_checkpoint(latest_checkpoint(trained / "ckpts"))  # weights_only load
@@ -161,7 +161,7 @@ def test_nerf_learns_the_sample_scene(trained):
 
 
 def test_nerf_depth_is_finite_and_inside_the_bounds(trained):
-    from pipelines.model.registry import camera_from_view
+    from pipelines.scene.views import camera_from_view
     from pipelines.train import load_run
 
     model, dataset, _, _ = load_run(trained)

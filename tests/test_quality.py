@@ -27,7 +27,7 @@ DOWNSCALE = 2
 
 def _train_both(scene: Path, work: Path, medium: str) -> dict[str, dict]:
     from pipelines.evaluate import score_run
-    from pipelines.model.hybrid import MediumConfig
+    from pipelines.model.hybrid import HybridOptions
     from pipelines.train import TrainConfig, load_run, run, sh_degree_at
 
     for args in (["calibrate", str(scene / "images"), "-o", str(work), "--colmap", str(scene / "sparse" / "0")],
@@ -35,9 +35,9 @@ def _train_both(scene: Path, work: Path, medium: str) -> dict[str, dict]:
         subprocess.run([*CLI, "-q", *args], check=True, env=_env(), timeout=300)
     scores = {}
     for model in ("3dgs", "hybrid"):
-        medium_cfg = MediumConfig(kind=medium) if model == "hybrid" else None
+        medium_cfg = HybridOptions(kind=medium) if model == "hybrid" else None
         run_dir = run(TrainConfig(work=work, model=model, max_steps=STEPS[medium], seed=0, backend=BACKEND, eval_every=0,
-                                  checkpoint_every=STEPS[medium], medium=medium_cfg, downscale=DOWNSCALE))
+                                  checkpoint_every=STEPS[medium], model_options=medium_cfg, downscale=DOWNSCALE))
         trained, dataset, cfg, step = load_run(run_dir)
         degree = sh_degree_at(step, cfg.sh_degree_interval, cfg.max_sh_degree)
         scores[model] = score_run(trained, dataset, gt_dir=scene / "gt", sh_degree=degree, backend=BACKEND).metrics

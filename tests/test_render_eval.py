@@ -36,12 +36,12 @@ def _sparse(scene: Path) -> Path:
 
 
 def _train_cfg(work: Path, model: str, **kw):
-    from pipelines.model.hybrid import MediumConfig
     from pipelines.model.strategy import DensifyConfig
     from pipelines.train import TrainConfig
+    from pipelines.train.config import model_spec
 
     if model != "3dgs":
-        kw.setdefault("medium", MediumConfig(resolution=8, samples=16, init="default"))
+        kw.setdefault("model_options", model_spec(model).options(resolution=8, samples=16, init="default"))
     return TrainConfig(work=work, model=model, max_steps=30, checkpoint_every=30, eval_every=0, log_every=5,
                        sh_degree_interval=10, backend=BACKEND,
                        densify=DensifyConfig(refine_start=5, refine_stop=20, refine_every=10, reset_every=25), **kw)
@@ -140,7 +140,8 @@ def test_point_cloud_reads_back_and_renders_what_the_checkpoint_renders(trained,
 
     from pipelines.io.ply import read_gaussian_ply
     from pipelines.model import gaussians as G
-    from pipelines.model.registry import GaussianSplatModel, camera_from_view
+    from pipelines.model.splat import GaussianSplatModel
+    from pipelines.scene.views import camera_from_view
     from pipelines.train import load_run, sh_degree_at
 
     path = rendered["3dgs"] / "point_cloud.ply"
@@ -245,7 +246,7 @@ class _Oracle:
                 dataset.images[i], read_gt_clean(gt, view.name), np.where(np.isfinite(depth), depth, 0))
 
     def render(self, camera, *, sh_degree, backend, components):
-        from pipelines.model.registry import Render
+        from pipelines.model.base import Render
 
         photo, clean, depth = self.by_pose[camera.viewmat.numpy().tobytes()]
         t = torch.from_numpy

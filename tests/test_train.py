@@ -243,7 +243,7 @@ def test_ctrl_c_writes_checkpoint_and_exits_cleanly(scene, tmp_path, uninterrupt
 
 
 def test_poisoned_learning_rate_stops_at_step_one(scene, tmp_path):
-    from pipelines.model.registry import GaussianLearningRates
+    from pipelines.model.gaussians import GaussianLearningRates
     from pipelines.train import run
 
     work = _copy_scene(scene, tmp_path)

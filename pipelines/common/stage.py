@@ -4,9 +4,12 @@ Layout of a workspace::
 
     WORK/calibrate/  WORK/seed/  WORK/train/<run>/  WORK/render/<run>/  WORK/eval/<run>/
 
-A stage runs in a staging folder beside its target (``WORK/.calibrate.staging-<pid>``); only when all of
-its files and its manifest (status "done") are written is the folder swapped in. An interrupted stage
-therefore never leaves a manifest marked done, and the previous finished outputs stay in place.
+A one-shot stage (`run_stage`) runs in a staging folder beside its target (``WORK/.calibrate.staging-<pid>``);
+only when all of its files and its manifest (status "done") are written is the folder swapped in. An
+interrupted stage therefore never leaves a manifest marked done, and the previous finished outputs stay in
+place. A stage that resumes in place (train: its checkpoints must survive a kill) cannot work in a staging
+folder; `plan_in_place` takes the same decisions for it (skip when up to date, re-run when changed) and adds
+the ones of resuming, and the stage marks its manifest "running" until it is done.
 """
 
 from __future__ import annotations
@@ -115,19 +118,10 @@ def run_stage(
     config_dict = comparable_config(config)
     input_hashes = hash_inputs(inputs)
     previous = read_manifest(stage_dir)
-    if stage_dir.exists() and previous is None and any(stage_dir.iterdir()):
-        raise UserError(
-            f"exists but is not a scatter-recon {name} stage (no {MANIFEST}); move it away or pick another workspace",
-            stage_dir,
-        )
-    if (
-        not force
-        and previous is not None
-        and previous.get("status") == "done"
-        and previous.get("inputs") == input_hashes
-        and previous.get("config") == config_dict
-    ):
-        info(f"[green]{name}[/green]: up to date, skipped (inputs and config unchanged; --force re-runs) → {stage_dir}")
+    _check_is_stage(stage_dir, previous, f"{name} stage", "pick another workspace")
+    if not force and previous is not None and previous.get("status") == "done" and \
+            _same(previous, input_hashes, config_dict):
+        _skipped(name, stage_dir)
         return stage_dir
     if previous is not None and previous.get("status") == "done" and not force:
         info(f"[yellow]{name}[/yellow]: inputs or config changed, re-running")
@@ -157,6 +151,70 @@ def run_stage(
         shutil.rmtree(staging, ignore_errors=True)
         raise
     return stage_dir
+
+
+def _check_is_stage(stage_dir: Path, previous: dict | None, what: str, elsewhere: str) -> None:
+    if stage_dir.exists() and previous is None and any(stage_dir.iterdir()):
+        raise UserError(f"exists but is not a scatter-recon {what} (no {MANIFEST}); move it away or {elsewhere}",
+                        stage_dir)
+
+
+def _same(previous: dict, inputs: dict, config: dict) -> bool:
+    return previous.get("inputs") == inputs and previous.get("config") == config
+
+
+def _skipped(name: str, stage_dir: Path) -> None:
+    info(f"[green]{name}[/green]: up to date, skipped (inputs and config unchanged; --force re-runs) → {stage_dir}")
+
+
+def changes(previous: dict, inputs: dict, config: dict) -> str:
+    """What differs between a recorded stage and this one: the inputs by name, each config key old → new."""
+    parts = [f"input {k}" for k in sorted(set(inputs) | set(previous.get("inputs", {})))
+             if inputs.get(k) != previous.get("inputs", {}).get(k)]
+    old = previous.get("config", {})
+    for key in sorted(set(config) | set(old)):
+        if config.get(key) != old.get(key):
+            parts.append(f"{key}: {json.dumps(old.get(key))} → {json.dumps(config.get(key))}")
+    return "; ".join(parts) or "nothing"
+
+
+@dataclass(frozen=True)
+class InPlacePlan:
+    """What a stage that writes in place does with the folder it finds."""
+
+    skip: bool = False  # finished with the same inputs and config: nothing to do
+    clear: bool = False  # start over: whatever is in the folder goes first
+    resume: bool = False  # continue the unfinished stage there (from its newest checkpoint)
+
+
+def plan_in_place(stage_dir: Path, name: str, previous: dict | None, inputs: dict, config: dict, *, force: bool,
+                  resume: bool, what: str, elsewhere: str) -> InPlacePlan:
+    """The decision for a resumable stage folder whose manifest was ``previous`` (read by the caller, so that
+    it can upgrade an older record first; ``inputs`` and ``config`` as recorded): up to date → skip (a
+    line says so); finished but changed → start over (unless ``resume`` asks to continue it: an error);
+    unfinished → ``resume`` continues it if nothing changed, else a one-line error saying what to pass.
+    ``what`` names the stage's folder in messages ("train run"), ``elsewhere`` the way out of a foreign one."""
+    stage_dir = Path(stage_dir)
+    _check_is_stage(stage_dir, previous, what, elsewhere)
+    if previous is None or force:
+        return InPlacePlan(clear=force, resume=resume and not force)
+    same = _same(previous, inputs, config)
+    if previous.get("status") == "done":
+        if same:
+            _skipped(name, stage_dir)
+            return InPlacePlan(skip=True)
+        if resume:
+            raise UserError(f"the finished run here has other inputs or config ({changes(previous, inputs, config)}); "
+                            "--force starts it over", stage_dir)
+        info(f"[yellow]{name}[/yellow]: inputs or config changed, re-running from scratch")
+        return InPlacePlan(clear=True)
+    if not resume:
+        raise UserError(f"an unfinished {what} is here (status {previous.get('status')!r}); pass --resume to continue "
+                        "it or --force to start over", stage_dir)
+    if not same:
+        raise UserError(f"cannot resume: inputs or config differ from the run here "
+                        f"({changes(previous, inputs, config)}); --force starts over", stage_dir)
+    return InPlacePlan(resume=True)
 
 
 # Options that change how a stage talks, not what it computes, are left out of the comparison.

@@ -35,32 +35,37 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..raster import Camera
+from ..losses.frequency import frequency_loss
+from ..losses.hazelines import haze_line_loss
+from ..losses.microflake import microflake_consistency
 from ..metrics.consistency import backproject
+from ..raster import Camera
 from ..raster.sampling import bilinear_taps, gather_taps
-from .hybrid import HybridModel, MediumConfig
+from ..scene.views import camera_from_view
+from .base import ModelSpec, Render, option
+from .hybrid import HybridModel, HybridOptions, build_hybrid
 from .medium import MediumPoint
-from .registry import Render, camera_from_view
-
-TERMS = ("hl", "mf", "fr")
-
 
 @dataclass(frozen=True)
-class ConsistencyConfig:
-    """The three terms of `full` and how each step samples them (recorded in the train manifest)."""
+class FullOptions(HybridOptions):
+    """`hybrid`'s medium options, and the three terms of `full` and how each step samples them (all recorded
+    in the train manifest)."""
 
-    haze_lines: bool = True  # --no-hl turns the term off (not computed, not logged)
-    microflake: bool = True  # --no-mf
-    frequency: bool = True  # --no-fr
-    lambda_hl: float = 1.0  # SPEC §3
-    lambda_mf: float = 0.5
-    lambda_fr: float = 0.1
-    hl_batch: int = 128  # anchors of the rendered view per step
-    mf_points: int = 128  # medium points per step
-    fr_cutoff: float = 0.05  # radial frequency r_c, cycles per pixel
+    haze_lines: bool = option(True, "--no-hl", "Without the haze-lines colour consistency (ablation).",
+                              sets=False)  # off: not computed, not logged
+    microflake: bool = option(True, "--no-mf", "Without the microflake scattering consistency (ablation).",
+                              sets=False)
+    frequency: bool = option(True, "--no-fr", "Without the frequency-aware decoupling (ablation).", sets=False)
+    lambda_hl: float = option(1.0, "--lambda-hl", "Weight of L_HL.")  # SPEC §3
+    lambda_mf: float = option(0.5, "--lambda-mf", "Weight of L_MF.")
+    lambda_fr: float = option(0.1, "--lambda-fr", "Weight of L_FR.")
+    hl_batch: int = option(128, "--hl-batch", "Haze-line anchors of the rendered view per step.")
+    mf_points: int = option(128, "--mf-points", "Medium points per step for L_MF.")
+    fr_cutoff: float = option(0.05, "--fr-cutoff", "L_FR's radial cutoff, cycles per pixel.")
     depth_cache_px: int = 64  # cached depth of each view: about this many cells on its long side
 
     def check(self) -> None:
+        super().check()
         for name in ("lambda_hl", "lambda_mf", "lambda_fr"):
             if getattr(self, name) < 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be ≥ 0, got {getattr(self, name)}")
@@ -179,10 +184,9 @@ class _DepthCache:
 class FullModel(HybridModel):
     name = "full"
 
-    def __init__(self, params, extent, lrs, medium, config: MediumConfig, init, consistency: ConsistencyConfig,
-                 seed: int = 0):
+    def __init__(self, params, extent, lrs, medium, config: FullOptions, init, seed: int = 0):
         super().__init__(params, extent, lrs, medium, config, init)
-        self.consistency = consistency
+        self.consistency = config
         self.generator = torch.Generator().manual_seed(int(seed) + 2)  # the terms' own draws, not the loop's
         self._slot_base: int | None = None  # steps of several views: one draw of ``generator`` per step
         self._draws = self.generator  # what the terms draw from (a per-slot stream in such steps)
@@ -238,8 +242,6 @@ class FullModel(HybridModel):
         return self._render(camera, sh_degree, backend, "terms" if cfg.haze_lines or cfg.frequency else "train")
 
     def regularizers(self, render: Render, view: int) -> dict[str, tuple[float, Tensor]]:
-        from ..losses.frequency import frequency_loss
-
         terms = super().regularizers(render, view)
         cfg = self.consistency
         if (cfg.haze_lines or cfg.microflake) and view not in self.cameras:
@@ -253,8 +255,6 @@ class FullModel(HybridModel):
         return terms
 
     def _haze_lines(self, render: Render, view: int) -> Tensor:
-        from ..losses.hazelines import haze_line_loss
-
         a = self.anchors
         elems = a.by_view.get(view)
         if elems is None or len(elems) == 0:
@@ -289,8 +289,6 @@ class FullModel(HybridModel):
         return loss
 
     def _microflake(self, render: Render, view: int) -> Tensor:
-        from ..losses.microflake import microflake_consistency
-
         cache, camera = self.depths, self.cameras[view]
         depth = render.depth.detach()[..., 0]
         field = self.medium
@@ -348,9 +346,8 @@ class FullModel(HybridModel):
 
 
 def build_full(init, dataset, cfg) -> FullModel:
-    from .hybrid import build_hybrid
-
-    return build_hybrid(init, dataset, cfg, model_class=FullModel, consistency=cfg.consistency, seed=cfg.seed)
+    return build_hybrid(init, dataset, cfg, model_class=FullModel, seed=cfg.seed)
 
 
-__all__ = ["ConsistencyConfig", "FullModel", "TERMS", "build_full"]
+SPEC = ModelSpec(name="full", summary="the method: hybrid plus the consistency terms of SPEC §3", build=build_full,
+                 options=FullOptions, has_medium=True)

@@ -15,6 +15,8 @@ unit direction from the camera centre to the mean.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -31,6 +33,25 @@ SH_C3 = (
     -0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
     -0.4570457994644658, 1.445305721320277, -0.5900435899266435,
 )
+
+
+@dataclass(frozen=True)
+class GaussianLearningRates:
+    """3DGS rates (SPEC §5); ``means`` is multiplied by the scene extent and decays to ``means_final``."""
+
+    means: float = 1.6e-4
+    means_final: float = 1.6e-6
+    sh_dc: float = 2.5e-3
+    sh_rest: float = 2.5e-3 / 20  # 3DGS: higher SH bands learn 20× slower than the DC term
+    opacity: float = 5e-2
+    scales: float = 5e-3
+    quats: float = 1e-3
+    background: float = 1e-2  # the learned background colour (not a 3DGS parameter)
+
+
+def scene_extent(dataset) -> float:
+    """3DGS's scene extent: 1.1 × the radius of the camera centres around their mean."""
+    return 1.1 * float(dataset.scene_radius)
 
 
 def num_sh_coeffs(degree: int) -> int:

@@ -28,35 +28,46 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..common.media import MEDIA
 from ..io.ply import GaussianPly
+from ..losses.medium import total_variation
 from ..raster import Camera, rasterize
 from . import gaussians as G
-from .medium import MEDIA, MediumField, MediumInit
+from .base import ModelOptions, ModelSpec, Render, option
+from .gaussians import scene_extent
+from .medium import MediumField, MediumInit
+from .medium_init import initial_medium
 from .medium_view import EVALUATIONS
-from .registry import GaussianSplatModel, Render, scene_extent
+from .splat import GaussianSplatModel
 
 
 @dataclass(frozen=True)
-class MediumConfig:
+class HybridOptions(ModelOptions):
     """Options of the medium branch (all recorded in the train manifest)."""
 
-    kind: str = "fog"  # fog: SPEC §1-2; water: SeaThru's two extinctions
-    resolution: int = 32  # grid nodes per axis over the contracted space [-2, 2]³ (half inside the box)
-    samples: int = 32  # K quadrature intervals per ray
-    evaluation: str = "frustum"  # frustum lattice per view, or "gaussian" (K samples to every Gaussian)
+    kind: str = option("fog", "--medium", "Medium: fog (SPEC §1-2) or water (SeaThru: separate direct and "
+                       "back-scatter extinction).", choices=MEDIA)
+    # grid nodes per axis over the contracted space [-2, 2]³ (half inside the box)
+    resolution: int = option(32, "--medium-grid", "Medium grid nodes per axis.")
+    samples: int = option(32, "--medium-samples", "Quadrature intervals per ray.")
+    evaluation: str = option("frustum", "--medium-eval", "Medium per view on a coarse frustum lattice, or K "
+                             "samples to every Gaussian.", choices=tuple(EVALUATIONS))
     cell_px: float = 16.0  # frustum lattice spacing in pixels
     max_rays: int = 32  # at most this many lattice rays per image axis
-    far_factor: float = 10.0  # far bound = far_factor × scene extent
+    far_factor: float = option(10.0, "--medium-far", "Far bound of the medium, in scene extents (rays that hit "
+                               "nothing end there).")
     # Adam on the raw grid and the lights (SPEC §5). Measured on sample_data/fog: 10× this (5e-3) lets the
     # Gaussians take the fog back and the medium fade (airlight 0.63 against 0.72-0.80, no clean gain).
-    lr: float = 5e-4
-    lr_final: float = 5e-5  # the rate decays exponentially to this over the run
+    lr: float = option(5e-4, "--medium-lr", "Medium learning rate, decayed 10× over the run.")
+    lr_final: float = 5e-5  # the rate decays exponentially to this over the run (--medium-lr sets lr / 10)
     scale_lr: float = 1e-2  # the global extinction log-scale (the level of the whole medium) ...
     scale_lr_final: float = 1e-3  # ... decayed to this
-    tv_weight: float = 1e-3  # total-variation prior on the raw grid
-    init: str = "hazelines"  # starting airlight and extinction: single-image haze-lines, or "default"
+    tv_weight: float = option(1e-3, "--medium-tv", "Weight of the medium's total-variation prior.")
+    init: str = option("hazelines", "--medium-init", "Start the airlight and extinction from single-image "
+                       "haze-lines, or from defaults.", choices=("hazelines", "default"))
     init_views: int = 8  # views the haze-lines initialisation looks at
-    precision: str = "auto"  # medium branch under bf16 autocast: "auto" (on CUDA), "bf16" (anywhere), "fp32"
+    precision: str = option("auto", "--medium-precision", "bf16 autocast for the medium branch: on CUDA (auto), "
+                            "everywhere (bf16) or never.", choices=("auto", "bf16", "fp32"))
 
     def check(self) -> None:
         if self.kind not in MEDIA:
@@ -76,11 +87,20 @@ class MediumConfig:
         if self.tv_weight < 0:
             raise ValueError(f"medium tv_weight must be ≥ 0, got {self.tv_weight}")
 
+    def updated(self, values):
+        values = dict(values)
+        if "lr" in values and "lr_final" not in values:  # --medium-lr: the decay stays 10× over the run
+            values["lr_final"] = values["lr"] / 10
+        return replace(self, **values)
+
+    def for_checkpoint(self) -> "HybridOptions":
+        return replace(self, init="default")  # the checkpoint replaces the starting medium: no haze-lines pass
+
 
 class HybridModel(GaussianSplatModel):
     name = "hybrid"
 
-    def __init__(self, params: dict[str, Tensor], extent: float, lrs, medium: MediumField, config: MediumConfig,
+    def __init__(self, params: dict[str, Tensor], extent: float, lrs, medium: MediumField, config: HybridOptions,
                  init: MediumInit):
         super().__init__(params, extent, lrs, background=(0.0, 0.0, 0.0), learn_background=False)
         self.medium = medium
@@ -151,8 +171,6 @@ class HybridModel(GaussianSplatModel):
         return render
 
     def regularizers(self, render: Render, view: int) -> dict[str, tuple[float, Tensor]]:
-        from ..losses.medium import total_variation
-
         if self.config.tv_weight == 0:
             return {}
         return {"medium_tv": (self.config.tv_weight, total_variation(self.medium.params["grid"]))}
@@ -254,9 +272,7 @@ def scene_box(dataset, points: np.ndarray, pad: float = 0.1) -> tuple[np.ndarray
 
 def build_hybrid(init: GaussianPly, dataset, cfg, model_class: type = HybridModel, **extra) -> HybridModel:
     """The hybrid model (or a subclass, given its extra constructor arguments) from the seed Gaussians."""
-    from .medium_init import initial_medium
-
-    mcfg: MediumConfig = cfg.medium
+    mcfg: HybridOptions = cfg.model_options
     params = G.params_from_ply(init, cfg.max_sh_degree)
     extent = scene_extent(dataset)
     center, half = scene_box(dataset, init.means)
@@ -265,4 +281,5 @@ def build_hybrid(init: GaussianPly, dataset, cfg, model_class: type = HybridMode
     return model_class(params, extent, cfg.learning_rates, field, mcfg, start, **extra)
 
 
-__all__ = ["HybridModel", "MediumConfig", "build_hybrid", "scene_box"]
+SPEC = ModelSpec(name="hybrid", summary="ScatterSplatting: Gaussians for surfaces plus the volumetric medium",
+                 build=build_hybrid, options=HybridOptions, has_medium=True)

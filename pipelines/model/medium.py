@@ -45,7 +45,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-MEDIA = ("fog", "water")
+from ..common.media import MEDIA
 
 
 def contract(y: Tensor) -> Tensor:  # [P, 3] box coordinates -> [P, 3] in [-2, 2]

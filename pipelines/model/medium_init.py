@@ -20,8 +20,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..common.console import info
+from .gaussians import scene_extent
 from .medium import MediumInit
-from .registry import scene_extent
 
 MAX_INIT_WIDTH = 320
 _T_RANGE = (0.02, 0.995)  # transmissions outside this say little about σ
@@ -60,7 +60,7 @@ def _default_airlight(images: list[np.ndarray]) -> np.ndarray:
 
 
 def initial_medium(dataset, cfg) -> MediumInit:
-    """The starting airlight and extinction for ``cfg`` (a MediumConfig) on ``dataset``."""
+    """The starting airlight and extinction for ``cfg`` (the hybrid options) on ``dataset``."""
     extent = scene_extent(dataset)
     train_idx = dataset.split("train")
     # a dataset loaded without its photos (rendering a trained run) starts from the defaults

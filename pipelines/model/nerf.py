@@ -34,23 +34,24 @@ from torch import Tensor, nn
 from ..io.ply import GaussianPly
 from ..raster import Camera
 from ..scene.rays import image_pixels, pixel_rays
-from .registry import ModelHooks, RayRender, Render, camera_from_view
+from ..scene.views import camera_from_view
+from .base import ModelHooks, ModelOptions, ModelSpec, RayRender, Render, option
 
 _EPS_WEIGHT = 1e-5  # Σ w below this: the ray hit nothing (depth 0), as the rasterizer's alpha threshold
 
 
 @dataclass(frozen=True)
-class NerfConfig:
+class NerfOptions(ModelOptions):
     """Options of `--model nerf` (recorded in the train manifest). The defaults are the paper's; a CPU run
     without them given takes `CPU_DEFAULTS` (train's device budget)."""
 
-    width: int = 256
-    depth: int = 8
+    width: int = option(256, "--nerf-width", "MLP width.")
+    depth: int = option(8, "--nerf-depth", "MLP layers.")
     pos_freqs: int = 10
     dir_freqs: int = 4
-    samples: int = 64  # coarse samples per ray
-    fine_samples: int = 128  # importance samples per ray (0: coarse only)
-    ray_batch: int = 4096  # rays per optimiser step
+    samples: int = option(64, "--nerf-samples", "Coarse samples per ray.")
+    fine_samples: int = option(128, "--nerf-fine-samples", "Importance samples per ray, 0 for no fine network.")
+    ray_batch: int = option(4096, "--ray-batch", "Rays per step.")
     chunk: int = 16384  # rays per forward pass when rendering a whole image (bounds memory)
     lr: float = 5e-4
     lr_final: float = 5e-5  # exponential decay to this over the run
@@ -72,11 +73,11 @@ class NerfConfig:
 
 # Without CUDA: a narrower, shallower network, fewer samples and rays, 1/17 of the paper's multiply-adds per
 # ray. Same maths, smaller numbers; still 0.7 s a step on the fog sample on 2 cores (README, `--model nerf`).
-CPU_DEFAULTS = NerfConfig(width=128, depth=4, samples=32, fine_samples=32, ray_batch=512)
+CPU_DEFAULTS = NerfOptions(width=128, depth=4, samples=32, fine_samples=32, ray_batch=512)
 
 
-def nerf_defaults(device_type: str) -> NerfConfig:
-    return NerfConfig() if device_type == "cuda" else CPU_DEFAULTS
+def nerf_defaults(device_type: str) -> NerfOptions:
+    return NerfOptions() if device_type == "cuda" else CPU_DEFAULTS
 
 
 def positional_encoding(x: Tensor, freqs: int) -> Tensor:  # [..., C] -> [..., C (1 + 2 freqs)]
@@ -167,7 +168,7 @@ class NerfModel(ModelHooks):
     num_gaussians = 0
     rays_per_step: int  # the train loop samples this many rays per step instead of rendering a view
 
-    def __init__(self, config: NerfConfig, center: np.ndarray, radius: float, points: np.ndarray,
+    def __init__(self, config: NerfOptions, center: np.ndarray, radius: float, points: np.ndarray,
                  background: tuple[float, float, float], learn_background: bool):
         self.config = config
         self.rays_per_step = config.ray_batch
@@ -328,10 +329,15 @@ class NerfModel(ModelHooks):
 
 def build_nerf(init: GaussianPly, dataset, cfg) -> NerfModel:
     """From the seed cloud (near/far, the bounding sphere) and the dataset's scene normalisation."""
-    config = cfg.nerf if cfg.nerf is not None else NerfConfig()
+    config = cfg.model_options if cfg.model_options is not None else NerfOptions()
     points = np.asarray(init.means, np.float32)
     center = np.asarray(dataset.scene_center, np.float32)
     centres = np.stack([np.asarray(v.center, np.float32) for v in dataset.views]) if dataset.views else points[:1]
     reach = np.concatenate([np.linalg.norm(points - center, axis=1), np.linalg.norm(centres - center, axis=1)])
     radius = float(np.quantile(reach, 0.99)) * 1.05 if reach.size else float(dataset.scene_radius)
     return NerfModel(config, center, max(radius, 1e-6), points, tuple(cfg.background), cfg.learn_background)
+
+
+SPEC = ModelSpec(name="nerf", summary="NeRF (MLPs with positional encoding, hierarchical sampling) in clear air",
+                 build=build_nerf, options=NerfOptions, device_defaults=nerf_defaults, trains_on_rays=True,
+                 has_gaussians=False)

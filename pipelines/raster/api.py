@@ -12,49 +12,20 @@ from __future__ import annotations
 
 import importlib.util
 import shutil
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import torch
 from torch import Tensor
 
 from . import torch_ref
 from .camera import Camera
+from .types import DEPTH_ALPHA_EPS, GaussianParams, RenderOutput
 
+# the rasterizer backends (--backend of train, render, eval, bench, run)
 BACKENDS = ("auto", "cpu", "torch", "cuda")
-# alpha is 0 exactly or at least 1/255, so any cut below that separates "hit" from "empty"
-_DEPTH_ALPHA_EPS = 1e-6
 
 
-@dataclass(frozen=True)
-class GaussianParams:
-    means: Tensor  # [N, 3] world space
-    quats: Tensor  # [N, 4] (w, x, y, z), normalised inside the rasterizer
-    scales: Tensor  # [N, 3] activated (positive)
-    opacities: Tensor  # [N] activated, in (0, 1)
-
-    def __post_init__(self) -> None:
-        n = self.means.shape[0]
-        expected = {"means": (n, 3), "quats": (n, 4), "scales": (n, 3), "opacities": (n,)}
-        for name, shape in expected.items():
-            got = tuple(getattr(self, name).shape)
-            if got != shape:
-                raise ValueError(f"GaussianParams.{name} must be {list(shape)}, got {list(got)}")
-
-    @property
-    def num(self) -> int:
-        return self.means.shape[0]
-
-
-@dataclass(frozen=True)
-class RenderOutput:
-    colors: Tensor  # [H, W, C]
-    depth: Tensor  # [H, W, 1] expected view-space depth, 0 where alpha is 0
-    alpha: Tensor  # [H, W, 1] 1 - final transmittance
-    means2d: Tensor  # [N, 2] projected centres (px); its .grad is dL/d(means2d) after backward
-    radii: Tensor  # [N] int32 pixel radius of the 3-sigma box, 0 for culled Gaussians
-
-
-def _gsplat_available() -> bool:
+def gsplat_available() -> bool:
     return importlib.util.find_spec("gsplat") is not None
 
 
@@ -63,7 +34,7 @@ def available_backends() -> list[str]:
     names = ["torch"]
     if shutil.which("c++") or shutil.which("g++"):
         names.append("cpu")
-    if torch.cuda.is_available() and _gsplat_available():
+    if torch.cuda.is_available() and gsplat_available():
         names.append("cuda")
     return names
 
@@ -73,7 +44,7 @@ def _resolve_backend(backend: str, device: torch.device) -> str:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if backend != "auto":
         return backend
-    if device.type == "cuda" and torch.cuda.is_available() and _gsplat_available():
+    if device.type == "cuda" and torch.cuda.is_available() and gsplat_available():
         return "cuda"
     return "cpu"
 
@@ -135,8 +106,8 @@ def rasterize(
             gaussians, camera, colors, tile_size, track_grad
         )
 
-    hit = alpha > _DEPTH_ALPHA_EPS
-    depth = torch.where(hit, depth / alpha.clamp_min(_DEPTH_ALPHA_EPS), torch.zeros_like(depth))
+    hit = alpha > DEPTH_ALPHA_EPS
+    depth = torch.where(hit, depth / alpha.clamp_min(DEPTH_ALPHA_EPS), torch.zeros_like(depth))
     if background is not None:
         color = color + (1 - alpha)[..., None] * background.to(color.dtype)
     return RenderOutput(

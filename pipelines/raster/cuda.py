@@ -9,8 +9,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .api import _DEPTH_ALPHA_EPS, GaussianParams, RenderOutput
 from .camera import Camera
+from .types import DEPTH_ALPHA_EPS, GaussianParams, RenderOutput
 
 
 def _import_rasterization():
@@ -45,7 +45,7 @@ def rasterize_cuda(
     )
     color = render[0, ..., :num_channels]
     alpha = alphas[0]
-    depth = torch.where(alpha > _DEPTH_ALPHA_EPS, render[0, ..., num_channels : num_channels + 1],
+    depth = torch.where(alpha > DEPTH_ALPHA_EPS, render[0, ..., num_channels : num_channels + 1],
                         torch.zeros_like(alpha))
     if background is not None:
         color = color + (1 - alpha) * background.to(color)

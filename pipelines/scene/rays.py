@@ -1,4 +1,4 @@
-"""Camera rays of pixels, and random ray batches over a set of views (for models trained on rays).
+"""Camera rays of pixels; the order in which training draws views (whole views, or ray batches across them).
 
 A ray is o + t·d with d = R⁻¹ K⁻¹ [u, v, 1]ᵀ *not* normalised: its camera-space z component is 1, so the
 ray parameter t is the z-depth, the same depth the rasterizer reports. Pixel (u, v) is sampled at its
@@ -62,3 +62,25 @@ class RaySampler:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.generator.set_state(state["generator"])
+
+
+class ViewSampler:
+    """Training views in shuffled passes (a fresh permutation whenever the pass is used up), for models that
+    render one whole view per step (3DGS's order)."""
+
+    def __init__(self, indices: list[int], seed: int):
+        self.indices = torch.tensor(indices, dtype=torch.int64)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.queue: list[int] = []
+
+    def next(self) -> int:
+        if not self.queue:
+            self.queue = self.indices[torch.randperm(len(self.indices), generator=self.generator)].tolist()
+        return self.queue.pop(0)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"generator": self.generator.get_state(), "queue": torch.tensor(self.queue, dtype=torch.int64)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.generator.set_state(state["generator"])
+        self.queue = state["queue"].tolist()

@@ -7,10 +7,9 @@ from pathlib import Path
 
 import click
 
-from ..options import output_opt, raster_backend_opt, seed_opt, threads_opt
+from ..options import backend_opt, medium_opt, output_opt, seed_opt, threads_opt
+from . import train as train_command
 
-# ConsistencyConfig switch → the train flag that turns it off
-_TERM_FLAGS = (("haze_lines", "--no-hl"), ("microflake", "--no-mf"), ("frequency", "--no-fr"))
 _SET_BY_BENCH = ("--model", "--run", "--run-name", "--devices")  # bench trains in its own process
 
 
@@ -20,10 +19,7 @@ def train_argv(tcfg) -> list[str]:
             "--backend", tcfg.backend, "--downscale", str(tcfg.downscale)]
     if tcfg.max_steps is not None:
         argv += ["--max-steps", str(tcfg.max_steps)]
-    if tcfg.medium is not None:
-        argv += ["--medium", tcfg.medium.kind]
-    if tcfg.consistency is not None:
-        argv += [flag for field, flag in _TERM_FLAGS if not getattr(tcfg.consistency, field)]
+    argv += train_command.model_option_argv(tcfg)
     if tcfg.num_threads:
         argv += ["--num-threads", str(tcfg.num_threads)]
     if tcfg.resume:
@@ -43,13 +39,11 @@ def train_options(train_args: str):
             raise UserError(f"--train-args cannot set {flag}: bench sets it for each model")
 
     def options(tcfg):
-        from . import train as train_command
-
         argv = train_argv(tcfg)
         if "--force" in extra and "--resume" in argv:
             argv.remove("--resume")
         with train_command.command.make_context("scatter-recon train", argv + extra) as ctx:
-            return train_command.config_from_options(**ctx.params)
+            return train_command.config_from_options(ctx.params)
 
     return options
 
@@ -63,9 +57,8 @@ def train_options(train_args: str):
 @click.option("--steps", type=int, default=None,
               help="Training steps of every model [train's budget: 30000 on CUDA, 3000 on the CPU].")
 @seed_opt
-@click.option("--medium", "medium_kind", type=click.Choice(["fog", "water"]), default=None,
-              help="Medium of the models that have one [water for a synth underwater scene, else fog].")
-@raster_backend_opt
+@medium_opt("Medium of the models that have one [water for a synth underwater scene, else fog].")
+@backend_opt()
 @click.option("--downscale", type=int, default=1, show_default=True, help="Train on images divided by this.")
 @click.option("--gt", "gt_dir", type=click.Path(path_type=Path), default=None,
               help="Ground truth for eval [SCENE/gt when the poses were imported from SCENE/sparse/0].")

@@ -6,19 +6,18 @@ from pathlib import Path
 
 import click
 
-from ..options import force_opt, images_arg, output_opt
+from ..options import force_opt, images_arg, medium_opt, output_opt
 
 
 @click.command("dehaze")
 @images_arg
 @output_opt("out", "Output folder (restored/, transmission/, airlight.json, manifest.json).")
-@click.option("--medium", type=click.Choice(["fog", "water"]), default="fog", show_default=True,
-              help="fog: one transmission for all channels; water: per-channel, t_c = t_B^(β_c/β_B).")
+@medium_opt("fog: one transmission for all channels; water: per-channel, t_c = t_B^(β_c/β_B).", default="fog")
 @click.option("--t-min", type=float, default=0.1, show_default=True,
               help="Lowest transmission allowed (keeps the restoration from amplifying noise).")
 @click.option("--skip-bad", is_flag=True, help="Skip unreadable images with a warning instead of failing.")
 @force_opt
-def command(images: Path, out: Path, medium: str, t_min: float, skip_bad: bool, force: bool) -> None:
+def command(images: Path, out: Path, medium_kind: str, t_min: float, skip_bad: bool, force: bool) -> None:
     """Single-image haze-lines on every photo in IMAGES (a folder, or one photo), written to OUT.
 
     Per photo: the airlight (Berman et al., ICCP 2017; water: the veiling light), the transmission
@@ -34,4 +33,4 @@ def command(images: Path, out: Path, medium: str, t_min: float, skip_bad: bool, 
     """
     from pipelines.dehaze import DehazeConfig, run
 
-    run(DehazeConfig(images=images, out=out, medium=medium, t_min=t_min, skip_bad=skip_bad, force=force))
+    run(DehazeConfig(images=images, out=out, medium=medium_kind, t_min=t_min, skip_bad=skip_bad, force=force))

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from ..options import force_opt, raster_backend_opt, threads_opt, trained_run_opt, workspace_arg
+from ..options import backend_opt, force_opt, threads_opt, trained_run_opt, workspace_arg
 
 
 @click.command("eval")
@@ -19,7 +19,7 @@ from ..options import force_opt, raster_backend_opt, threads_opt, trained_run_op
 @click.option("--lpips/--no-lpips", default=True, show_default=True, help="Compute LPIPS (AlexNet).")
 @click.option("--min-views", type=int, default=3, show_default=True,
               help="Consistency metrics over SfM anchors seen in at least this many views.")
-@raster_backend_opt
+@backend_opt()
 @threads_opt
 @force_opt
 def command(work: Path, run_name: str | None, gt_dir: Path | None, compare_runs: tuple[str, ...], lpips: bool,

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from ..options import force_opt, raster_backend_opt, threads_opt, trained_run_opt, workspace_arg
+from ..options import backend_opt, force_opt, threads_opt, trained_run_opt, workspace_arg
 
 
 @click.command("render")
@@ -22,7 +22,7 @@ from ..options import force_opt, raster_backend_opt, threads_opt, trained_run_op
 @click.option("--fps", type=float, default=30.0, show_default=True, help="Frame rate of the video.")
 @click.option("--medium-resolution", type=int, default=64, show_default=True,
               help="Nodes per axis of the medium grid in medium.npz.")
-@raster_backend_opt
+@backend_opt()
 @threads_opt
 @force_opt
 def command(work: Path, run_name: str | None, split: str, camera_path: str, frames: int, fps: float,

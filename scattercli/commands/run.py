@@ -9,7 +9,7 @@ from pathlib import Path
 
 import click
 
-from ..options import images_arg, output_opt, seed_opt
+from ..options import backend_opt, images_arg, medium_opt, output_opt, seed_opt
 
 
 def _stage_args(option: str):
@@ -23,15 +23,14 @@ def _stage_args(option: str):
 @click.option("--colmap", "colmap_model", type=click.Path(path_type=Path), default=None,
               help="Import this COLMAP model instead of running SfM (as calibrate --colmap).")
 @click.option("--model", default="full", show_default=True, help="What to train (as train --model).")
-@click.option("--medium", "medium_kind", type=click.Choice(["fog", "water"]), default=None,
-              help="Medium of hybrid models [fog].")
+@medium_opt("Medium of the models that have one (as train --medium) [fog].")
 @click.option("--run", "run_name", default=None, metavar="NAME", help="Run name (default: the model name).")
 @click.option("--max-steps", type=int, default=None,
               help="Training steps [the device's budget: 30000 on CUDA, 3000 on the CPU].")
 @click.option("--max-minutes", type=float, default=None, help="Stop training after this many minutes.")
 @click.option("--downscale", type=int, default=None, help="Train on images divided by this [1].")
-@click.option("--backend", type=click.Choice(["auto", "cpu", "torch", "cuda"]), default="auto", show_default=True,
-              help="Rasterizer for train, render and eval.")
+@backend_opt("Rasterizer for train, render and eval: native CPU kernel, plain-torch twin (slow), gsplat on "
+             "CUDA, or auto (CUDA when present).")
 @seed_opt
 @click.option("--path", "camera_path", type=click.Choice(["orbit", "interp", "none"]), default="orbit",
               show_default=True, help="Video camera path of render.")

@@ -1,27 +1,128 @@
-"""`scatter-recon train`."""
+"""`scatter-recon train`.
+
+The loop's options are written here once; each model's options come from its spec
+(`pipelines.model.registry`): every field of its options dataclass that has a ``--flag`` becomes an option
+of this command, with the models that take it and their defaults in its help. A flag given for a model that
+does not take it is a one-line error.
+"""
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import Any
 
 import click
 
 from pipelines.common.distributed import DEFAULT_TIMEOUT_S
+from pipelines.model.base import Flag
+from pipelines.model.registry import SPECS
 from pipelines.scene.dataset import DEFAULT_IMAGE_CACHE_MB
 
-from ..options import force_opt, seed_opt, threads_opt, workspace_arg
+from ..options import backend_opt, force_opt, seed_opt, threads_opt, workspace_arg
 
 
-def _model_names() -> list[str]:
-    from pipelines.model.registry import MODELS
+# ---- the models' options, generated from their specs ----
+@dataclass
+class ModelFlag:
+    """One command-line option that one or more models take."""
 
-    return sorted(MODELS)
+    flag: Flag
+    param: str  # click's parameter name
+    fields: dict[str, str] = field(default_factory=dict)  # model name → the options field it sets
 
 
+def _model_flags() -> dict[str, ModelFlag]:
+    table: dict[str, ModelFlag] = {}
+    for name, spec in SPECS.items():
+        for field_name, flag in spec.flags():
+            entry = table.setdefault(flag.name, ModelFlag(flag, flag.name.lstrip("-").replace("-", "_")))
+            entry.fields[name] = field_name
+    return table
+
+
+MODEL_FLAGS = _model_flags()
+
+
+def _text(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def _defaults_text(flag: ModelFlag) -> str:
+    """The default of a flag's field per model and device, as the help shows it ("[32]", "[4096 on CUDA, 512
+    on the CPU]", "[full: 1, toy: 2]")."""
+    per_model = {}
+    for model, name in flag.fields.items():
+        spec = SPECS[model]
+        cuda, cpu = (getattr(spec.default_options(device), name) for device in ("cuda", "cpu"))
+        per_model[model] = _text(cuda) if cuda == cpu else f"{_text(cuda)} on CUDA, {_text(cpu)} on the CPU"
+    if len(set(per_model.values())) == 1:
+        return f"[{next(iter(per_model.values()))}]"
+    return "[" + ", ".join(f"{model}: {text}" for model, text in per_model.items()) + "]"
+
+
+def _click_option(flag: ModelFlag) -> click.Option:
+    models = ", ".join(flag.fields)
+    help_text = f"{models}: {flag.flag.help}"
+    if flag.flag.sets is not None:
+        return click.Option([flag.flag.name, flag.param], is_flag=True, default=False, help=help_text)
+    spec = SPECS[next(iter(flag.fields))]
+    example = getattr(spec.default_options("cpu"), flag.fields[spec.name])
+    kind = click.Choice(flag.flag.choices) if flag.flag.choices else type(example)
+    return click.Option([flag.flag.name, flag.param], type=kind, default=None,
+                        help=f"{help_text} {_defaults_text(flag)}")
+
+
+def model_options(command):
+    """Add every model's flags to ``command`` (after its own options, before --help)."""
+    command.params.extend(_click_option(flag) for flag in MODEL_FLAGS.values())
+    return command
+
+
+def model_option_argv(tcfg) -> list[str]:
+    """`train` arguments that give ``tcfg.model_options``: each flag whose field differs from the model's
+    defaults on the training device, and a model's medium (bench passes its configs on as command lines)."""
+    from pipelines.train.config import model_spec, training_device
+
+    options = tcfg.model_options
+    if options is None:
+        return []
+    spec = model_spec(tcfg.model)
+    defaults = spec.default_options(training_device(tcfg.backend).type)
+    argv: list[str] = []
+    for entry in MODEL_FLAGS.values():
+        name = entry.fields.get(tcfg.model)
+        if name is None:
+            continue
+        value = getattr(options, name)
+        if entry.flag.sets is not None:
+            argv += [entry.flag.name] if value == entry.flag.sets and value != getattr(defaults, name) else []
+        elif value != getattr(defaults, name) or entry.flag.name == "--medium":
+            argv += [entry.flag.name, str(value)]
+    return argv
+
+
+def _given_model_options(model: str, params: dict[str, Any]) -> dict[str, Any]:
+    """The model options given on the command line, by field; a UserError for a flag the model does not take."""
+    from pipelines.common.errors import UserError
+
+    given = {}
+    for entry in MODEL_FLAGS.values():
+        value = params.get(entry.param)
+        if value is None or (entry.flag.sets is not None and value is False):
+            continue
+        if model not in entry.fields:
+            raise UserError(f"--model {model} does not take {entry.flag.name} (it applies to "
+                            f"{', '.join(entry.fields)})")
+        given[entry.fields[model]] = entry.flag.sets if entry.flag.sets is not None else value
+    return given
+
+
+@model_options
 @click.command("train")
 @workspace_arg()
-@click.option("--model", type=click.Choice(_model_names()), default="3dgs", show_default=True,
-              help="What to train (see SPEC §4).")
+@click.option("--model", type=click.Choice(sorted(SPECS)), default="3dgs", show_default=True,
+              help="What to train: " + "; ".join(f"{name}, {spec.summary}" for name, spec in SPECS.items()) + ".")
 @click.option("--run-name", "--run", "run_name", default=None, metavar="NAME",
               help="Output folder WORK/train/NAME (default: the model name). Under torchrun spell it "
                    "--run-name (torchrun refuses --run as an abbreviation of its --run-path).")
@@ -30,8 +131,7 @@ def _model_names() -> list[str]:
 @click.option("--max-minutes", type=float, default=None,
               help="Stop after this much training time, with a final checkpoint and evaluation.")
 @seed_opt
-@click.option("--backend", type=click.Choice(["auto", "cpu", "torch", "cuda"]), default="auto", show_default=True,
-              help="Rasterizer: native CPU kernel, plain-torch twin (slow), gsplat on CUDA, or auto.")
+@backend_opt()
 @click.option("--downscale", type=int, default=1, show_default=True, help="Divide image size by this.")
 @click.option("--checkpoint-every", type=int, default=1000, show_default=True,
               help="Write train/NAME/ckpts/step-*.pt every this many steps (and at the end).")
@@ -50,38 +150,7 @@ def _model_names() -> list[str]:
 @click.option("--max-gaussians", type=int, default=None,
               help="Stop growing at this many Gaussians (0: no cap) [none on CUDA, 50000 on the CPU].")
 @click.option("--learn-background/--fixed-background", default=True, show_default=True,
-              help="Learn the background colour (starts at grey) or keep it at grey.")
-@click.option("--medium", "medium_kind", type=click.Choice(["fog", "water"]), default=None,
-              help="Medium of hybrid models: fog (SPEC §1-2) or water (SeaThru: separate direct and "
-                   "back-scatter extinction) [fog].")
-@click.option("--medium-grid", type=int, default=None, help="Medium grid nodes per axis [32].")
-@click.option("--medium-samples", type=int, default=None, help="Quadrature intervals per ray [32].")
-@click.option("--medium-eval", type=click.Choice(["frustum", "gaussian"]), default=None,
-              help="Medium per view on a coarse frustum lattice, or K samples to every Gaussian [frustum].")
-@click.option("--medium-far", type=float, default=None,
-              help="Far bound of the medium, in scene extents (rays that hit nothing end there) [10].")
-@click.option("--medium-lr", type=float, default=None, help="Medium learning rate, decayed 10× over the run [5e-4].")
-@click.option("--medium-tv", type=float, default=None, help="Weight of the medium's total-variation prior [1e-3].")
-@click.option("--medium-init", type=click.Choice(["hazelines", "default"]), default=None,
-              help="Start the airlight and extinction from single-image haze-lines, or from defaults [hazelines].")
-@click.option("--medium-precision", type=click.Choice(["auto", "bf16", "fp32"]), default=None,
-              help="bf16 autocast for the medium branch: on CUDA (auto), everywhere (bf16) or never [auto].")
-@click.option("--no-hl", "no_hl", is_flag=True, help="full without the haze-lines colour consistency (ablation).")
-@click.option("--no-mf", "no_mf", is_flag=True, help="full without the microflake scattering consistency (ablation).")
-@click.option("--no-fr", "no_fr", is_flag=True, help="full without the frequency-aware decoupling (ablation).")
-@click.option("--lambda-hl", type=float, default=None, help="Weight of L_HL in full [1.0].")
-@click.option("--lambda-mf", type=float, default=None, help="Weight of L_MF in full [0.5].")
-@click.option("--lambda-fr", type=float, default=None, help="Weight of L_FR in full [0.1].")
-@click.option("--hl-batch", type=int, default=None, help="Haze-line anchors of the rendered view per step [128].")
-@click.option("--mf-points", type=int, default=None, help="Medium points per step for L_MF [128].")
-@click.option("--fr-cutoff", type=float, default=None, help="L_FR's radial cutoff, cycles per pixel [0.05].")
-@click.option("--ray-batch", type=int, default=None,
-              help="nerf: rays per step [4096 on CUDA, 512 on the CPU].")
-@click.option("--nerf-samples", type=int, default=None, help="nerf: coarse samples per ray [64 on CUDA, 32 on the CPU].")
-@click.option("--nerf-fine-samples", type=int, default=None,
-              help="nerf: importance samples per ray, 0 for no fine network [128 on CUDA, 32 on the CPU].")
-@click.option("--nerf-width", type=int, default=None, help="nerf: MLP width [256 on CUDA, 64 on the CPU].")
-@click.option("--nerf-depth", type=int, default=None, help="nerf: MLP layers [8 on CUDA, 4 on the CPU].")
+              help="Learn the background colour (starts at grey) or keep it at grey (3dgs, nerf).")
 @click.option("--patience", type=int, default=None,
               help="Early stopping: validation checks without improvement before stopping, counted after "
                    "density control; 0 turns it off [5 for runs of 5000+ steps, else 0].")
@@ -101,22 +170,14 @@ def _model_names() -> list[str]:
 @click.option("--resume", is_flag=True, help="Continue an unfinished run from its newest checkpoint.")
 @threads_opt
 @force_opt
-def command(work: Path, model: str, run_name: str | None, max_steps: int | None, max_minutes: float | None,
-            seed: int, backend: str,
-            downscale: int, checkpoint_every: int, eval_every: int, log_every: int, sh_degree_interval: int,
-            densify: bool, refine_start, refine_stop, refine_every, reset_every, grad_threshold, prune_opacity,
-            max_gaussians, learn_background: bool, medium_kind, medium_grid, medium_samples, medium_eval,
-            medium_far, medium_lr, medium_tv, medium_init, medium_precision, no_hl: bool, no_mf: bool,
-            no_fr: bool, lambda_hl, lambda_mf, lambda_fr, hl_batch, mf_points, fr_cutoff, ray_batch, nerf_samples,
-            nerf_fine_samples, nerf_width, nerf_depth, patience, val_views: int, val_every: int,
-            batch_size: int, devices: int, dist_timeout: float, image_cache_mb: float, resume: bool,
-            num_threads, force: bool) -> None:
+def command(**params: Any) -> None:
     """Train a model on WORK (needs finished `calibrate` and `seed`); outputs in WORK/train/NAME/.
 
     Without --max-steps a run takes the device's budget: the 3DGS schedule (30k steps) on CUDA, 3000 steps
     and at most 50000 Gaussians on the CPU (minutes on a laptop). Step-counted density-control knobs
     default to the 3DGS schedule (tuned for 30k steps) compressed in proportion for shorter runs; the
-    resolved values are recorded in train/NAME/manifest.json.
+    resolved values are recorded in train/NAME/manifest.json. The options after --force belong to the
+    models named at the start of their help.
     Ctrl-C writes a checkpoint and stops; --resume continues exactly where it stopped.
 
     \b
@@ -132,12 +193,11 @@ def command(work: Path, model: str, run_name: str | None, max_steps: int | None,
       scatter-recon train work/ --model full --devices 2            (2 processes, one view each per step)
       torchrun --nproc-per-node 4 -m scattercli train work/ --model full --run-name full-4gpu
     """
-    options = dict(locals())  # the parameters above, by name
-    from pipelines.train import run
+    from pipelines.train.loop import run
 
-    cfg = config_from_options(**options)  # checks the options before any process starts
-    if devices > 1:
-        _launch(devices, cfg)
+    cfg = config_from_options(params)  # checks the options before any process starts
+    if params["devices"] > 1:
+        _launch(params["devices"], cfg)
         return
     run(cfg)
 
@@ -148,12 +208,11 @@ def _launch(devices: int, cfg) -> None:
 
     from pipelines.common.distributed import env_world, launch, strip_option
     from pipelines.common.errors import UserError
-    from pipelines.train import training_device
+    from pipelines.common.stage import require_done
+    from pipelines.train.config import training_device
 
     if env_world()[1] > 1:
         raise UserError("--devices starts the ranks itself; under torchrun leave it out (--nproc-per-node sets them)")
-    from pipelines.common.stage import require_done
-
     for stage in ("calibrate", "seed"):  # what every rank would refuse, said once before any rank starts
         require_done(cfg.work / stage, stage)
     device = training_device(cfg.backend)
@@ -170,64 +229,38 @@ def _launch(devices: int, cfg) -> None:
     launch(devices, strip_option(argv, "--devices"))
 
 
-def config_from_options(*, work: Path, model: str, run_name, max_steps, max_minutes, seed, backend, downscale,
-                        checkpoint_every, eval_every, log_every, sh_degree_interval, densify, refine_start,
-                        refine_stop, refine_every, reset_every, grad_threshold, prune_opacity, max_gaussians,
-                        learn_background, medium_kind, medium_grid, medium_samples, medium_eval, medium_far,
-                        medium_lr, medium_tv, medium_init, medium_precision, no_hl, no_mf, no_fr, lambda_hl,
-                        lambda_mf, lambda_fr, hl_batch, mf_points, fr_cutoff, ray_batch, nerf_samples,
-                        nerf_fine_samples, nerf_width, nerf_depth, patience, val_views, val_every, resume,
-                        num_threads, force, batch_size=1, devices=1, dist_timeout=DEFAULT_TIMEOUT_S,
-                        image_cache_mb=DEFAULT_IMAGE_CACHE_MB):
-    """The TrainConfig of train's options (its parameters are the command's, by name), for the command and
-    for commands that pass train options on (``bench --train-args``)."""
+# TrainConfig fields that train's options of the same name set as they are
+_PLAIN = ("work", "model", "run_name", "max_minutes", "seed", "backend", "downscale", "checkpoint_every",
+          "eval_every", "log_every", "sh_degree_interval", "learn_background", "patience", "val_views", "val_every",
+          "batch_size", "dist_timeout", "image_cache_mb", "resume", "num_threads", "force")
+_DENSIFY = ("refine_start", "refine_stop", "refine_every", "reset_every", "grad_threshold", "prune_opacity")
+
+
+def config_from_options(params: dict[str, Any]):
+    """The TrainConfig of train's options (``params`` by name, as click parses them), for the command and for
+    commands that pass train options on (``bench --train-args``)."""
     from dataclasses import replace
 
     from pipelines.common.errors import UserError
-    from pipelines.model.hybrid import MediumConfig
-    from pipelines.model.full import ConsistencyConfig
-    from pipelines.model.nerf import nerf_defaults
-    from pipelines.model.registry import CONSISTENCY_MODELS, MEDIUM_MODELS, RAY_MODELS
-    from pipelines.train import TrainConfig, default_budget, default_densify, training_device
+    from pipelines.train.config import TrainConfig, default_budget, default_densify, model_spec, training_device
 
-    if devices < 1:
-        raise UserError(f"--devices must be at least 1, got {devices}")
-    budget = default_budget(backend)
-    max_steps = budget.max_steps if max_steps is None else max_steps
+    if params.get("devices", 1) < 1:
+        raise UserError(f"--devices must be at least 1, got {params['devices']}")
+    budget = default_budget(params["backend"])
+    max_steps = budget.max_steps if params["max_steps"] is None else params["max_steps"]
     if max_steps < 1:
         raise UserError(f"--max-steps must be at least 1, got {max_steps}")
-    knobs = {"refine_start": refine_start, "refine_stop": refine_stop, "refine_every": refine_every,
-             "reset_every": reset_every, "grad_threshold": grad_threshold, "prune_opacity": prune_opacity,
-             "max_gaussians": budget.max_gaussians if max_gaussians is None else max_gaussians}
+    knobs = {k: params[k] for k in _DENSIFY if params[k] is not None}
+    knobs["max_gaussians"] = budget.max_gaussians if params["max_gaussians"] is None else params["max_gaussians"]
     try:
-        strategy = replace(default_densify(max_steps), enabled=densify,
-                           **{k: v for k, v in knobs.items() if v is not None})
+        strategy = replace(default_densify(max_steps), enabled=params["densify"], **knobs)
     except ValueError as exc:
         raise UserError(str(exc)) from None
-    medium_opts = {"kind": medium_kind, "resolution": medium_grid, "samples": medium_samples,
-                   "evaluation": medium_eval, "far_factor": medium_far, "lr": medium_lr, "tv_weight": medium_tv,
-                   "init": medium_init, "precision": medium_precision}
-    given = {k: v for k, v in medium_opts.items() if v is not None}
-    if "lr" in given:
-        given["lr_final"] = given["lr"] / 10
-    medium = MediumConfig(**given) if model in MEDIUM_MODELS or given else None
-    term_opts = {"lambda_hl": lambda_hl, "lambda_mf": lambda_mf, "lambda_fr": lambda_fr, "hl_batch": hl_batch,
-                 "mf_points": mf_points, "fr_cutoff": fr_cutoff}
-    terms = {k: v for k, v in term_opts.items() if v is not None}
-    terms.update({k: False for k, off in (("haze_lines", no_hl), ("microflake", no_mf), ("frequency", no_fr)) if off})
-    consistency = ConsistencyConfig(**terms) if model in CONSISTENCY_MODELS or terms else None
-    nerf_opts = {"ray_batch": ray_batch, "samples": nerf_samples, "fine_samples": nerf_fine_samples,
-                 "width": nerf_width, "depth": nerf_depth}
-    given = {k: v for k, v in nerf_opts.items() if v is not None}
-    nerf = None
-    if given and model not in RAY_MODELS:
-        raise UserError(f"--model {model} is not a NeRF; --ray-batch and the --nerf-* options apply to nerf")
+    model = params["model"]
+    given = _given_model_options(model, params)
+    options = None
     if given:
-        nerf = replace(nerf_defaults(training_device(backend).type), **given)
-    return TrainConfig(work=work, model=model, medium=medium, consistency=consistency, nerf=nerf, patience=patience,
-                    val_views=val_views, val_every=val_every, run_name=run_name, max_steps=max_steps,
-                    max_minutes=max_minutes, seed=seed, backend=backend,
-                    downscale=downscale, checkpoint_every=checkpoint_every, eval_every=eval_every,
-                    log_every=log_every, sh_degree_interval=sh_degree_interval, densify=strategy,
-                    learn_background=learn_background, num_threads=num_threads, resume=resume, force=force,
-                    batch_size=batch_size, dist_timeout=dist_timeout, image_cache_mb=image_cache_mb)
+        options = model_spec(model).default_options(training_device(params["backend"]).type).updated(given)
+    known = {f.name for f in fields(TrainConfig)}
+    plain = {k: params[k] for k in _PLAIN if k in known and k in params}
+    return TrainConfig(**plain, max_steps=max_steps, densify=strategy, model_options=options)

@@ -1,0 +1,107 @@
+"""`--model 3dgs`: plain 3D Gaussian splatting in clear air (SPEC §4): τ = 1, A = 0, a background colour."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from ..io.ply import GaussianPly
+from ..raster import Camera, GaussianParams, rasterize
+from . import gaussians as G
+from .base import ModelHooks, ModelSpec, Render
+from .gaussians import GaussianLearningRates, scene_extent
+
+
+class GaussianSplatModel(ModelHooks):
+    """Plain 3D Gaussian splatting in clear air: τ = 1, A = 0, plus a background colour (SPEC §4),
+    learned by default so that sky and haze need no Gaussians."""
+
+    name = "3dgs"
+
+    def __init__(self, params: dict[str, Tensor], extent: float, lrs: GaussianLearningRates,
+                 background: tuple[float, float, float] = (0.0, 0.0, 0.0), learn_background: bool = False):
+        G.check_params(params)
+        self.gaussians = torch.nn.ParameterDict({k: torch.nn.Parameter(params[k].contiguous()) for k in G.PARAM_NAMES})
+        self.extent = float(extent)
+        self.lrs = lrs
+        self.background = torch.nn.Parameter(torch.tensor(background, dtype=torch.float32),
+                                             requires_grad=learn_background)
+        self.learn_background = learn_background
+        self.device = torch.device("cpu")
+
+    def to(self, device: torch.device | str) -> "GaussianSplatModel":
+        """Move the parameters (before the optimiser is built on them)."""
+        self.device = torch.device(device)
+        for k in G.PARAM_NAMES:
+            self.gaussians[k] = torch.nn.Parameter(self.gaussians[k].detach().to(self.device).contiguous())
+        self.background = torch.nn.Parameter(self.background.detach().to(self.device),
+                                             requires_grad=self.learn_background)
+        return self
+
+    @property
+    def num_gaussians(self) -> int:
+        return int(self.gaussians["means"].shape[0])
+
+    @property
+    def num_parameters(self) -> int:
+        return sum(int(p.numel()) for p in self.gaussians.values())
+
+    def splats(self, camera: Camera, sh_degree: int) -> tuple[GaussianParams, Tensor]:
+        """The rasterizer's Gaussians and their clean colours c_i [N, 3] toward ``camera``."""
+        p = self.gaussians
+        dirs = p["means"] - camera.center
+        dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        colors = G.sh_to_rgb(p["sh_dc"], p["sh_rest"], dirs, sh_degree)
+        params = GaussianParams(means=p["means"], quats=p["quats"], scales=G.scales(p), opacities=G.opacity(p))
+        return params, colors
+
+    def render(self, camera: Camera, *, sh_degree: int, backend: str = "auto", components: bool = False) -> Render:
+        """Clear air: τ = 1 and no medium, so Ĵ = Î_surf = the render and Î_vol = 0."""
+        params, colors = self.splats(camera, sh_degree)
+        out = rasterize(params, camera, colors, backend=backend, background=self.background)
+        render = Render(rgb=out.colors, alpha=out.alpha, depth=out.depth, means2d=out.means2d, radii=out.radii)
+        if components:
+            render = replace(render, clean=out.colors, surface=out.colors, medium=torch.zeros_like(out.colors),
+                             transmission=torch.ones_like(out.colors))
+        return render
+
+    def param_groups(self) -> list[dict[str, Any]]:
+        lr = self.lrs
+        rates = {
+            "means": lr.means * self.extent, "sh_dc": lr.sh_dc, "sh_rest": lr.sh_rest,
+            "opacity_logits": lr.opacity, "log_scales": lr.scales, "quats": lr.quats,
+        }
+        groups = [{"name": k, "params": [self.gaussians[k]], "lr": rates[k]} for k in G.PARAM_NAMES]
+        groups[0]["lr_final"] = lr.means_final * self.extent
+        if self.learn_background:
+            groups.append({"name": "background", "params": [self.background], "lr": lr.background})
+        return groups
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"gaussians": {k: v.detach().clone() for k, v in self.gaussians.items()},
+                "background": self.background.detach().clone()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        params = state["gaussians"]
+        G.check_params(params)
+        for k in G.PARAM_NAMES:
+            self.gaussians[k] = torch.nn.Parameter(params[k].to(self.device).clone().contiguous())
+        self.background = torch.nn.Parameter(state["background"].to(self.device).clone(),
+                                             requires_grad=self.learn_background)
+
+    def to_ply(self) -> GaussianPly:
+        return G.params_to_ply(dict(self.gaussians.items()))
+
+
+def build_3dgs(init: GaussianPly, dataset, cfg) -> GaussianSplatModel:
+    """From the seed PLY: SH padded to degree ``cfg.max_sh_degree``; extent = 1.1 × camera radius (3DGS)."""
+    params = G.params_from_ply(init, cfg.max_sh_degree)
+    return GaussianSplatModel(params, scene_extent(dataset), cfg.learning_rates, tuple(cfg.background),
+                              cfg.learn_background)
+
+
+SPEC = ModelSpec(name="3dgs", summary="3D Gaussian splatting in clear air (a learned background colour)",
+                 build=build_3dgs)
