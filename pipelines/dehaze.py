@@ -21,10 +21,10 @@ import numpy as np
 from .common import atomic
 from .common.console import info, progress, warn
 from .common.errors import UserError
+from .common.media import MEDIA
 from .common.stage import StageContext, run_stage
 from .io.images import IMAGE_SUFFIXES, check_images, list_images, read_image
 
-MEDIA = ("fog", "water")
 
 
 @dataclass

@@ -11,8 +11,6 @@ Images are float [H, W, 3] in [0, 1], treated as linear radiance (I = J t + A (1
 deterministic: the colour clustering starts from a uniform grid, not a random seed.
 """
 
-from .airlight import estimate_airlight
-from .restore import DehazeResult, dehaze_image
-from .transmission import estimate_transmission
+from .restore import DehazeResult, dehaze_image, estimate_airlight, estimate_transmission
 
 __all__ = ["DehazeResult", "dehaze_image", "estimate_airlight", "estimate_transmission"]

@@ -37,20 +37,10 @@ MAX_SIDE = 480  # images are shrunk to this longest side before clustering
 PLANES = ((0, 1), (1, 2), (0, 2))  # RG, GB, RB
 
 
-def estimate_airlight(image: np.ndarray, medium: str = "fog") -> np.ndarray:
-    """Airlight [3] in [0, 1] of a hazy image [H, W, 3] (float in [0, 1]).
-
-    fog: the haze-line Hough vote of this module. water: the veiling light, the median colour of the
-    open water (``underwater.estimate_veiling_light``); underwater the scene is often brighter than the
-    veiling light in green and blue, which breaks the Hough vote's brightness constraint.
-    """
-    image = _check_image(image)
-    if medium == "water":
-        from .underwater import estimate_veiling_light
-
-        return estimate_veiling_light(image)
-    if medium != "fog":
-        raise ValueError(f"medium must be 'fog' or 'water', got {medium!r}")
+def haze_line_airlight(image: np.ndarray) -> np.ndarray:
+    """Airlight [3] in [0, 1] of a foggy image [H, W, 3] (float in [0, 1]): the Hough vote of this module on
+    its clustered colours (``restore.estimate_airlight`` chooses between this and water's veiling light)."""
+    image = check_image(image)
     clusters = cluster_colours(shrink(image).reshape(-1, 3), N_CLUSTERS)
     return hough_airlight(clusters.centres, clusters.weights)
 
@@ -146,7 +136,8 @@ def shrink(image: np.ndarray, max_side: int = MAX_SIDE) -> np.ndarray:
     return cv2.resize(image.astype(np.float32), size, interpolation=cv2.INTER_AREA).astype(image.dtype)
 
 
-def _check_image(image: np.ndarray) -> np.ndarray:
+def check_image(image: np.ndarray) -> np.ndarray:
+    """A float image [H, W, 3] as float64 clipped to [0, 1] (an AssertionError for anything else)."""
     image = np.asarray(image)
     assert image.ndim == 3 and image.shape[2] == 3, f"expected an [H, W, 3] image, got {image.shape}"
     assert np.issubdtype(image.dtype, np.floating), f"expected a float image in [0, 1], got {image.dtype}"

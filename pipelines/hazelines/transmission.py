@@ -24,7 +24,6 @@ from .wls import LAMBDA, wls_smooth
 
 N_HAZE_LINES = 1000
 T_MIN = 0.1
-MEDIA = ("fog", "water")
 FULL_COUNT = 50  # a haze-line with this many pixels is fully trusted
 
 
@@ -36,28 +35,6 @@ class HazeLineEstimate:
     reliability: np.ndarray  # [H, W] WLS data weight
     labels: np.ndarray  # [H, W] haze-line of each pixel
     n_lines_used: int  # haze-lines holding at least one pixel
-
-
-def estimate_transmission(
-    image: np.ndarray,  # [H, W, 3] float in [0, 1]
-    airlight: np.ndarray,  # [3]
-    medium: str = "fog",
-    t_min: float = T_MIN,
-) -> np.ndarray:
-    """Per-channel transmission [H, W, 3] float32 in [t_min, 1].
-
-    fog: one haze-line transmission for all three channels. water: t_c = t_B^{β_c/β_B} with the
-    attenuation ratios chosen as in ``underwater.restore_underwater``.
-    """
-    if medium not in MEDIA:
-        raise ValueError(f"medium must be one of {MEDIA}, got {medium!r}")
-    image, airlight = check_inputs(image, airlight, t_min)
-    if medium == "water":
-        from .underwater import restore_underwater
-
-        return restore_underwater(image, airlight, t_min).transmission
-    t = haze_line_transmission(image, airlight, t_min).transmission
-    return np.repeat(t[:, :, None], 3, axis=2).astype(np.float32)
 
 
 def haze_line_transmission(

@@ -46,6 +46,7 @@ import torch
 from torch import Tensor
 
 from ..common.media import MEDIA
+from ..common.rotations import rotmat_from_unit
 
 
 def contract(y: Tensor) -> Tensor:  # [P, 3] box coordinates -> [P, 3] in [-2, 2]
@@ -95,19 +96,9 @@ def _rotate_inverse(quats_unit: Tensor, vectors: Tensor) -> Tensor:  # [..., 4],
     return vectors + 2 * torch.cross(u, inner, dim=-1)
 
 
-def quat_to_rotmat(quats: Tensor) -> Tensor:  # [P, 4] (w, x, y, z), any norm -> [P, 3, 3]
-    q = _unit(quats)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], dim=-1).reshape(*q.shape[:-1], 3, 3)
-
-
 def sggx_matrix(log_scales: Tensor, quats: Tensor) -> Tensor:  # [P, 3], [P, 4] -> [P, 3, 3]
     """S = R diag(exp(l)) Rᵀ, symmetric positive definite for any raw values."""
-    rot = quat_to_rotmat(quats)
+    rot = rotmat_from_unit(_unit(quats))
     return rot @ torch.diag_embed(torch.exp(log_scales)) @ rot.transpose(-1, -2)
 
 

@@ -30,6 +30,7 @@ from dataclasses import dataclass, replace
 import torch
 from torch import Tensor
 
+from ..common.rotations import quat_to_rotmat
 from .gaussians import PARAM_NAMES
 
 REFERENCE_STEPS = 30_000  # the 3DGS schedule below is tuned for this many steps
@@ -94,16 +95,6 @@ class DensifyConfig:
 
     def prunes_large(self, step: int) -> bool:
         return step > self.reset_every
-
-
-def quat_to_rotmat(quats: Tensor) -> Tensor:  # [N, 4] (w, x, y, z) -> [N, 3, 3]
-    q = quats / quats.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], dim=-1).reshape(-1, 3, 3)
 
 
 def _logit(p: Tensor) -> Tensor:

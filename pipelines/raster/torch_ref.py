@@ -33,13 +33,14 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ..common.rotations import quat_to_rotmat
+
 # The constants of the maths above; rasterize_cpu.cpp repeats them and must stay in step.
 EPS2D = 0.3  # px^2 added to the 2-D covariance diagonal
 FOV_CLAMP_MARGIN = 0.3  # x/z is clamped to (1 + margin) times the half field of view
 ALPHA_MIN = 1.0 / 255.0  # contributions below this are skipped
 ALPHA_MAX = 0.99  # alpha is clamped so that 1 - alpha never vanishes
 TRANSMITTANCE_MIN = 1e-4  # a pixel stops once its transmittance would drop below this
-QUAT_EPS = 1e-12  # normalising a zero quaternion gives zero (identity rotation), not NaN
 
 
 @dataclass(frozen=True)
@@ -48,17 +49,6 @@ class Projection:
     conics: Tensor  # [N, 3] (a, b, c) of the inverse 2-D covariance [[a, b], [b, c]]
     depths: Tensor  # [N] camera-space z
     radii: Tensor  # [N] int32, 0 for culled Gaussians
-
-
-def quat_to_rotmat(quats: Tensor) -> Tensor:  # [N, 4] (w, x, y, z) -> [N, 3, 3]
-    q = quats / quats.norm(dim=-1, keepdim=True).clamp_min(QUAT_EPS)
-    w, x, y, z = q.unbind(-1)
-    rows = [
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ]
-    return torch.stack(rows, dim=-1).reshape(*quats.shape[:-1], 3, 3)
 
 
 def project(
