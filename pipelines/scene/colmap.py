@@ -1,4 +1,5 @@
-"""The one adapter between scatter-recon and pycolmap's model classes.
+"""The one adapter between scatter-recon and pycolmap: its model classes, its database, its calls run in a
+worker thread, and importing or undistorting a model.
 
 Conventions, fixed here: poses are COLMAP's ``cam_from_world`` (world-to-camera), camera axes are
 OpenCV's (x right, y down, z forward), pixel (0, 0) is the *corner* of the top-left pixel (so the centre
@@ -7,11 +8,14 @@ of pixel (i, j) is at (j + 0.5, i + 0.5)), as in COLMAP.
 
 from __future__ import annotations
 
+import shutil
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from ..common.console import console
 from ..common.errors import UserError
 
 MODEL_FILES = ("cameras", "images", "points3D")
@@ -166,3 +170,127 @@ def centre_alignment_errors(est: dict[str, np.ndarray], ref: dict[str, np.ndarra
     s, R, t = umeyama_similarity(A, B)
     err = np.linalg.norm((s * (R @ A.T)).T + t - B, axis=1)
     return err / radius
+
+
+# ---- running pycolmap, its database, importing and undistorting a model, statistics ----
+
+
+def is_pinhole(rec) -> bool:
+    """Whether every camera of the model is already undistorted (PINHOLE or SIMPLE_PINHOLE)."""
+    return {cam.model_name for cam in rec.cameras.values()} <= set(PINHOLE_MODELS)
+
+
+def check_model_images(rec, names: list[str], image_dir: Path, model_dir: Path) -> None:
+    """A one-line UserError when the model registers images that are not in the folder."""
+    registered = [im.name for im in rec.images.values() if is_registered(im)]
+    missing = sorted(set(registered) - set(names))
+    if missing:
+        shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+        raise UserError(f"model names {len(missing)} image(s) not in {image_dir}: {shown}", model_dir)
+
+
+def open_database(database: Path):
+    """pycolmap's own Database (never Python's sqlite3: two SQLite copies in one process corrupt the file)."""
+    import pycolmap
+
+    return pycolmap.Database.open(str(database))
+
+
+def in_worker(call, poll=None, interval: float = 0.25, seed: int = 0, cancellable: bool = False):
+    """Run a GIL-releasing pycolmap call in a worker thread; the main thread polls for progress.
+
+    ``call(token)`` gets a pycolmap CancellationToken: on Ctrl-C the token is cancelled (``cancellable``
+    calls only), the worker is waited for, and KeyboardInterrupt propagates (the stage's staging folder
+    is discarded).
+    COLMAP's random generator is per thread, so the worker seeds its own with ``seed``.
+    """
+    import pycolmap
+
+    token = pycolmap.CancellationToken()
+    result: dict = {}
+    began = threading.Event()
+
+    def target() -> None:
+        began.set()
+        try:
+            pycolmap.set_random_seed(seed)
+            result["value"] = call(token)
+        except BaseException as exc:  # re-raised in the caller's thread
+            result["error"] = exc
+
+    # Not a daemon: Python ends daemon threads at exit in the middle of their C++ frames, which aborts
+    # the process; an ordinary thread is waited for.
+    worker = threading.Thread(target=target, name="pycolmap", daemon=False)
+    try:
+        worker.start()  # a Ctrl-C can land inside start(), after the thread exists
+        while worker.is_alive():
+            worker.join(interval)
+            if poll is not None:
+                poll()
+    except KeyboardInterrupt:
+        # Wait for pycolmap to wind down before the stage deletes its staging folder. Cancelling
+        # feature extraction aborts the process (pycolmap 4.2), so only mapping, which can take
+        # minutes, is cancelled; extraction and matching run in short chunks.
+        if cancellable:
+            token.cancel()
+        began.wait(2.0)
+        while worker.is_alive():
+            try:
+                worker.join(0.5)
+            except KeyboardInterrupt:
+                pass
+        raise
+    if "error" in result:
+        raise result["error"]
+    return result.get("value")
+
+
+def copy_pinhole(rec, image_dir: Path, staging: Path) -> None:
+    """Already undistorted: copy the images and write the model as PINHOLE (SIMPLE_PINHOLE f → fx = fy = f)."""
+    import pycolmap
+
+    for cam in rec.cameras.values():
+        if cam.model_name == "SIMPLE_PINHOLE":
+            f, cx, cy = cam.params
+            cam.model = pycolmap.CameraModelId.PINHOLE
+            cam.params = [f, f, cx, cy]
+    (staging / "images").mkdir()
+    for image in rec.images.values():
+        if is_registered(image):
+            target = staging / "images" / image.name
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(Path(image_dir) / image.name, target)
+    (staging / "sparse").mkdir()
+    rec.write_binary(str(staging / "sparse"))
+
+
+def undistort(model_dir: Path, image_dir: Path, staging: Path) -> None:
+    import pycolmap
+
+    out = staging / ".undistort"
+    with console.status("undistorting images to PINHOLE"):
+        in_worker(lambda _token: pycolmap.undistort_images(out, model_dir, image_dir))
+    shutil.move(str(out / "images"), staging / "images")
+    shutil.move(str(out / "sparse"), staging / "sparse")
+    shutil.rmtree(out)
+
+
+def model_statistics(rec, names: list[str]) -> dict:
+    registered = sorted(im.name for im in rec.images.values() if is_registered(im))
+    reg_set = set(registered)
+    return {
+        "registered": len(registered),
+        "total": len(names),
+        "unregistered": [n for n in names if n not in reg_set],
+        "num_points3D": int(rec.num_points3D()),
+        "mean_track_length": float(rec.compute_mean_track_length()) if rec.num_points3D() else 0.0,
+        "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else 0.0,
+        "cameras": {int(cid): {"model": cam.model_name, "width": int(cam.width), "height": int(cam.height)}
+                    for cid, cam in rec.cameras.items()},
+    }
+
+
+def normalization(sparse_dir: Path) -> dict:
+    rec = read_model(sparse_dir)
+    centers = np.array(list(camera_centers(rec).values()))
+    return scene_normalization(centers)

@@ -9,7 +9,6 @@ does not take it is a one-line error.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
-from pathlib import Path
 from typing import Any
 
 import click

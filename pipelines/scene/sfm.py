@@ -1,0 +1,324 @@
+"""Structure from motion with pycolmap, the pieces `calibrate` drives: SIFT extraction with settings for
+the photos' contrast, exhaustive or sequential matching with loop closure by retrieval (`sequence`),
+incremental mapping, and a second pass with permissive settings for the images that did not register.
+
+Every call runs pycolmap in a worker thread (`colmap.in_worker`) so that progress bars move and Ctrl-C is
+heard; progress comes from calling pycolmap on chunks of images and pairs.
+"""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..common.console import info, progress
+from ..common.errors import UserError
+from . import colmap, sequence
+
+
+@dataclass(frozen=True)
+class SfmOptions:
+    """What the SfM calls need of calibrate's config (calibrate records the config itself)."""
+
+    images: Path  # the folder SIFT reads names from (and the mapper's image path)
+    camera_model: str = "SIMPLE_RADIAL"
+    single_camera: bool = True
+    max_image_size: int = 1600
+    mask: Path | None = None
+    max_features: int = 2048
+    matcher: str = "auto"
+    fast: bool = False
+    seed: int = 0
+    num_threads: int = -1
+
+
+# ---- determinism ----
+#
+# Determinism: COLMAP numbers images in the order its extraction threads finish, so two runs gave
+# different image ids, hence different pair order, initial pair and poses. An ordering pass inserts every
+# image first, single-threaded in name order, at a 32-pixel size with one feature (a fraction of a
+# second), and clears those features; the real extraction then fills the existing rows with whatever
+# thread count. Every RANSAC and mapper seed is set from --seed, as is each worker thread's generator,
+# and the mapper, bundle adjustment included, runs on one thread unless --fast.
+
+SEQUENCE_WINDOW = 10      # sequential matching: each frame with the next 10 (COLMAP's default overlap)
+LOOP_PAIRS_PER_IMAGE = 5  # loop closure: each frame with its 5 most similar frames beyond the window
+LOW_CONTRAST_PEAK = 0.002  # SIFT peak threshold for low-contrast photos (COLMAP's default is 0.02 / 3)
+SECOND_PASS_PEAK = 0.001
+
+
+def sift_options(cfg: SfmOptions, profile: str, device):
+    """pycolmap extraction options for a profile: default, low-contrast or permissive (second pass)."""
+    import pycolmap
+
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = cfg.max_image_size
+    extraction.num_threads = cfg.num_threads
+    extraction.use_gpu = device == pycolmap.Device.cuda
+    extraction.sift.max_num_features = cfg.max_features
+    if profile in ("low-contrast", "permissive"):
+        extraction.sift.peak_threshold = LOW_CONTRAST_PEAK if profile == "low-contrast" else SECOND_PASS_PEAK
+        extraction.sift.estimate_affine_shape = True
+    if profile == "permissive":
+        extraction.sift.domain_size_pooling = True
+    return extraction
+
+
+def sift_record(extraction, profile: str) -> dict:
+    sift = extraction.sift
+    return {"profile": profile, "max_num_features": int(sift.max_num_features),
+            "peak_threshold": round(float(sift.peak_threshold), 6),
+            "estimate_affine_shape": bool(sift.estimate_affine_shape),
+            "domain_size_pooling": bool(sift.domain_size_pooling), "max_image_size": int(extraction.max_image_size)}
+
+
+def registered_names(rec) -> list[str]:
+    return sorted(im.name for im in rec.images.values() if colmap.is_registered(im))
+
+
+def largest(models: dict):
+    return max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+
+
+def reader_options(cfg: SfmOptions):
+    import pycolmap
+
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = cfg.camera_model
+    if cfg.mask is not None:
+        reader.mask_path = str(cfg.mask)
+    return reader
+
+
+def camera_mode(cfg: SfmOptions):
+    import pycolmap
+
+    return pycolmap.CameraMode.SINGLE if cfg.single_camera else pycolmap.CameraMode.PER_IMAGE
+
+
+def insert_in_order(cfg: SfmOptions, names: list[str], image_dir: Path, database: Path) -> None:
+    """Create every image row (and its camera) in name order, without features (see the note above)."""
+    import pycolmap
+
+    ordering = pycolmap.FeatureExtractionOptions()
+    ordering.max_image_size = 32
+    ordering.num_threads = 1
+    ordering.sift.max_num_features = 1
+    colmap.in_worker(lambda token: pycolmap.extract_features(
+        database, image_dir, image_names=names, camera_mode=camera_mode(cfg), reader_options=reader_options(cfg),
+        extraction_options=ordering, device=pycolmap.Device.cpu, cancellation_token=token))
+    with colmap.open_database(database) as db:
+        db.clear_keypoints()
+        db.clear_descriptors()
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+    if [ids.get(n) for n in names] != sorted(ids.values()) or len(ids) != len(names):
+        raise UserError(f"feature extraction read {len(ids)} of {len(names)} images", cfg.images)
+
+
+def chunks(items: list, parts: int, minimum: int) -> list[list]:
+    size = max(minimum, -(-len(items) // parts))
+    return [items[i : i + size] for i in range(0, len(items), size)]
+
+
+# Progress comes from calling pycolmap on chunks, never from reading the database while it writes:
+# COLMAP aborts the process ("SQLite error: database is locked") when a reader holds the file as it
+# commits. Six to twelve calls cost about 1 s over one (71 beer frames: 15.9 s against 14.9-15.7 s).
+
+
+def extract(cfg: SfmOptions, names: list[str], image_dir: Path, database: Path, extraction, device,
+             label: str) -> None:
+    """SIFT into the existing image rows, a few chunks of images per call so that the bar moves."""
+    import pycolmap
+
+    with progress() as bar:
+        task = bar.add_task(label, total=len(names))
+        for part in chunks(names, 6, 8):
+            colmap.in_worker(lambda token, part=part: pycolmap.extract_features(
+                database, image_dir, image_names=part, camera_mode=camera_mode(cfg),
+                reader_options=reader_options(cfg), extraction_options=extraction, device=device,
+                cancellation_token=token))
+            bar.advance(task, len(part))
+    with colmap.open_database(database) as db:
+        wanted = set(names)
+        missing = sum(1 for im in db.read_all_images() if im.name in wanted and not db.exists_keypoints(im.image_id))
+    if missing:
+        raise UserError(f"feature extraction failed on {missing} of {len(names)} image(s)", cfg.images)
+
+
+def match_options(cfg: SfmOptions, device, guided: bool):
+    import pycolmap
+
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = cfg.num_threads
+    matching.use_gpu = device == pycolmap.Device.cuda
+    matching.guided_matching = guided
+    return matching
+
+
+def verification_options(cfg: SfmOptions, permissive: bool = False):
+    import pycolmap
+
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = cfg.seed
+    if permissive:
+        verification.min_num_inliers = 10
+    return verification
+
+
+def choose_matcher(cfg: SfmOptions, names: list[str], similarity) -> dict:
+    """exhaustive or sequential, and why (auto: a numeric run of names or neighbours far more alike)."""
+    if cfg.matcher != "auto":
+        return {"requested": cfg.matcher, "used": cfg.matcher, "reason": "asked for"}
+    if len(names) <= 2 * SEQUENCE_WINDOW + 1:
+        return {"requested": "auto", "used": "exhaustive",
+                "reason": f"{len(names)} images: a sequence window of {SEQUENCE_WINDOW} matches nearly every pair"}
+    if sequence.numeric_run(names):
+        return {"requested": "auto", "used": "sequential",
+                "reason": f"names form a numeric run ({sequence.describe_names(names)})"}
+    ordered, ratio = sequence.looks_sequential(similarity(), SEQUENCE_WINDOW)
+    if ordered:
+        return {"requested": "auto", "used": "sequential", "neighbour_ratio": round(ratio, 3),
+                "reason": f"consecutive images are {ratio:.1f}x more alike than distant ones "
+                          f"(> {sequence.SEQUENCE_RATIO:g})"}
+    return {"requested": "auto", "used": "exhaustive", "neighbour_ratio": round(ratio, 3),
+            "reason": f"no order in names or content (neighbour similarity ratio {ratio:.1f} "
+                      f"<= {sequence.SEQUENCE_RATIO:g})"}
+
+
+def bag_of_words_similarity(names: list[str], database: Path, seed: int) -> np.ndarray:
+    with colmap.open_database(database) as db:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        descriptors = [np.asarray(db.read_descriptors(ids[n]).data) for n in names]
+    return sequence.similarity_matrix(descriptors, seed=seed)
+
+
+def image_pairs(choice: dict, names: list[str], similarity) -> list[tuple[str, str]]:
+    """The image pairs to match: all of them, or the sequence window plus retrieved loop closures."""
+    n = len(names)
+    if choice["used"] == "exhaustive":
+        return [(names[i], names[j]) for i in range(n) for j in range(i + 1, n)]
+    window = sequence.sequential_pairs(n, SEQUENCE_WINDOW)
+    loops = sequence.loop_pairs(similarity(), LOOP_PAIRS_PER_IMAGE, SEQUENCE_WINDOW + 1)
+    choice.update(window=SEQUENCE_WINDOW, loop_closure_pairs=len(loops - window))
+    return [(names[i], names[j]) for i, j in sorted(window | loops)]
+
+
+def match(database: Path, names: list[str], pairs: list[tuple[str, str]], matching, device, staging: Path,
+           label: str, verification, seed: int) -> None:
+    """Match and verify the given pairs (pairs already in the database are skipped by COLMAP)."""
+    import pycolmap
+
+    pairs_file = staging / ".pairs.txt"
+    with progress() as bar:
+        task = bar.add_task(label, total=len(pairs))
+        for part in chunks(pairs, 12, 64):
+            pairs_file.write_text("".join(f"{a} {b}\n" for a, b in part))
+            pairing = pycolmap.ImportedPairingOptions()
+            pairing.match_list_path = pairs_file
+            colmap.in_worker(lambda token, pairing=pairing: pycolmap.match_image_pairs(
+                database, matching_options=matching, pairing_options=pairing, verification_options=verification,
+                device=device, cancellation_token=token), seed=seed)
+            bar.advance(task, len(part))
+    pairs_file.unlink()
+
+
+def mapping_options(cfg: SfmOptions, device, permissive: bool = False):
+    import pycolmap
+
+    options = pycolmap.IncrementalPipelineOptions()
+    options.random_seed = cfg.seed
+    options.mapper.random_seed = cfg.seed
+    options.triangulation.random_seed = cfg.seed
+    options.num_threads = cfg.num_threads
+    options.ba_use_gpu = device == pycolmap.Device.cuda
+    if not cfg.fast:
+        # One thread for the whole mapper: with more, about one run in six of the same database ended in
+        # another model (a murky 20-view scene, six runs), and Ceres' threaded reductions are not bit-exact.
+        options.num_threads = 1
+        options.mapper.num_threads = 1
+        options.ba_min_num_residuals_for_cpu_multi_threading = 2**31 - 1
+    if permissive:
+        options.min_num_matches = 10
+        options.mapper.abs_pose_min_num_inliers = 15
+        options.mapper.abs_pose_min_inlier_ratio = 0.15
+    return options
+
+
+def map_images(cfg: SfmOptions, database: Path, out: Path, n_images: int, device, input_path: Path | None = None,
+         permissive: bool = False, label: str = "incremental mapping") -> dict:
+    import pycolmap
+
+    out.mkdir(parents=True)
+    options = mapping_options(cfg, device, permissive)
+    registered = {"n": 0}
+
+    def next_image() -> None:  # called by the mapper (its thread) before each new image is registered
+        registered["n"] += 1
+
+    with progress() as bar:
+        task = bar.add_task(f"{label} (images tried)", total=n_images)
+        models = colmap.in_worker(
+            lambda token: pycolmap.incremental_mapping(
+                database, cfg.images, out, options=options, input_path=str(input_path or ""),
+                next_image_callback=next_image, cancellation_token=token),
+            lambda: bar.update(task, completed=min(registered["n"], n_images)), seed=cfg.seed, cancellable=True)
+        bar.update(task, completed=n_images)
+    return models or {}
+
+
+def second_pass(cfg: SfmOptions, names: list[str], missing: list[str], feature_dir: Path, database: Path,
+                 model_dir: Path | None, sfm_dir: Path, device, first_pairs: list[tuple[str, str]]):
+    """Permissive SIFT and matching for the images that did not register, then mapping continues.
+
+    A fresh database keeps the registered images' features and matches (same ids, by the ordering
+    pass); the missing images get new features (lower peak threshold, domain-size pooling, affine
+    shape) and are matched against every image with guided matching (when no model was built at all,
+    the first pass's pairs are matched again); the mapper resumes from the first model, if any, with
+    looser registration thresholds. Returns the new model, or None if it is no better.
+    """
+    import pycolmap
+
+    info(f"calibrate: {len(missing)} image(s) did not register; second pass with permissive settings")
+    second_db = sfm_dir / "database2.db"
+    insert_in_order(cfg, names, feature_dir, second_db)
+    keep = set(names) - set(missing)
+    with colmap.open_database(database) as old, colmap.open_database(second_db) as new:
+        ids = {im.name: im.image_id for im in old.read_all_images()}
+        new_ids = {im.name: im.image_id for im in new.read_all_images()}
+        if ids != new_ids:
+            return None
+        kept_ids = {ids[n] for n in keep}
+        for name in sorted(keep):
+            new.write_keypoints(ids[name], old.read_keypoints(ids[name]))
+            new.write_descriptors(ids[name], old.read_descriptors(ids[name]))
+        pair_ids, matches = old.read_all_matches()
+        for pair_id, m in zip(pair_ids, matches):
+            a, b = pycolmap.pair_id_to_image_pair(pair_id)
+            if a in kept_ids and b in kept_ids:
+                new.write_matches(a, b, m)
+        pair_ids, geometries = old.read_two_view_geometries()
+        for pair_id, g in zip(pair_ids, geometries):
+            a, b = pycolmap.pair_id_to_image_pair(pair_id)
+            if a in kept_ids and b in kept_ids:
+                new.write_two_view_geometry(a, b, g)
+    extraction = sift_options(cfg, "permissive", device)
+    extract(cfg, missing, feature_dir, second_db, extraction, device, "extract features (second pass)")
+    if len(missing) == len(names):
+        pairs = first_pairs
+    else:
+        pairs = sorted({tuple(sorted((m, other))) for m in missing for other in names if other != m})
+    match(second_db, names, pairs, match_options(cfg, device, guided=True), device, sfm_dir,
+           "match (second pass)", verification_options(cfg, permissive=True), cfg.seed)
+    models = map_images(cfg, second_db, sfm_dir / "pass2", len(names), device, input_path=model_dir, permissive=True,
+                  label="mapping (second pass)")
+    if not models:
+        return None
+    best = largest(models)
+    before = pycolmap.Reconstruction(str(model_dir)).num_reg_images() if model_dir is not None else 0
+    if best.num_reg_images() <= before:
+        return None
+    shutil.move(str(second_db), database)
+    return best
