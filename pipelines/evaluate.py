@@ -276,7 +276,6 @@ def _evaluate(cfg: EvalConfig, run_dir: Path, device: torch.device, ctx: StageCo
               gt_note: str | None = None) -> None:
     from .io import maps
     from .io.report import write_report
-    from .render import depth_range
     from .train.config import sh_degree_at
     from .train.runs import METRICS, load_run
 
@@ -299,7 +298,7 @@ def _evaluate(cfg: EvalConfig, run_dir: Path, device: torch.device, ctx: StageCo
     atomic.write_json(out / "metrics.json", metrics)
     atomic.write_json(out / "per_view.json", scores.per_view)
 
-    lo, hi = depth_range(dataset, dataset.split("test"))
+    lo, hi = dataset.depth_range(dataset.split("test"))
     grids = []
     for name, shown in scores.images.items():
         stem, cells = Path(name).stem, []

@@ -92,7 +92,7 @@ def _render_all(cfg: RenderConfig, run_dir: Path, device: torch.device, ctx: Sta
     degree = sh_degree_at(step, tcfg.sh_degree_interval, tcfg.max_sh_degree)
     indices = dataset.split(cfg.split)
     views = [dataset.views[i] for i in indices]
-    lo, hi = depth_range(dataset, indices)
+    lo, hi = dataset.depth_range(indices)
     scale = depth_png_scale(hi)
     split_dir = ctx.staging / cfg.split
     render_s, clipped = 0.0, []
@@ -191,23 +191,6 @@ def _write_video(cfg: RenderConfig, model, dataset, degree: int, device, path: P
 
     count = write_video(path, frames(), cfg.fps)
     return count, (count / clock["s"] if clock["s"] > 0 else None)
-
-
-def depth_range(dataset, indices: list[int]) -> tuple[float, float]:
-    """One colour range for a split's depth maps: the 2nd-98th percentile of the SfM points' depths in
-    those views (so every view shares a colour scale), or (0, 1) without points."""
-    wanted = set(indices)
-    depths = []
-    for track in dataset.tracks:
-        for v in track.view_indices:
-            if int(v) in wanted:
-                m = np.asarray(dataset.views[int(v)].cam_from_world)
-                depths.append(float(m[2, :3] @ track.xyz + m[2, 3]))
-    depths = np.asarray([d for d in depths if d > 0])
-    if len(depths) < 2:
-        return 0.0, 1.0
-    lo, hi = np.percentile(depths, [2, 98])
-    return float(lo), float(max(hi, lo + 1e-6))
 
 
 def depth_png_scale(far: float) -> float:

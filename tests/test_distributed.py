@@ -1,7 +1,7 @@
 """Training on several processes with torch.distributed (gloo on the CPU), and --batch-size.
 
 Each multi-process test starts real ranks: `scatter-recon train --devices 2` (torchrun's launcher) or the
-README's torchrun line. The scenes are the tiny ones of test_train (no SfM tracks) and test_full (tracks,
+command reference's torchrun line. The scenes are the tiny ones of test_train (no SfM tracks) and test_full (tracks,
 so `full`'s haze-line anchors are live).
 """
 
@@ -226,15 +226,16 @@ def test_a_hung_rank_stops_the_others_after_the_collective_timeout(tracked, tmp_
 
 
 def _readme_torchrun_lines() -> list[str]:
-    text = (REPO / "README.md").read_text(encoding="utf-8")
+    """The torchrun lines of the command reference (docs/commands.md, which the README links)."""
+    text = (REPO / "docs" / "commands.md").read_text(encoding="utf-8")
     return [line.strip() for line in text.splitlines() if line.strip().startswith("torchrun ")]
 
 
 def test_readme_torchrun_line_runs_as_typed(scene, tmp_path):
-    """The README's one-machine torchrun line, word for word (its work/ is this scene), with a short schedule
+    """The command reference's one-machine torchrun line, word for word (its work/ is this scene), with a short schedule
     appended: torchrun passes every option on, and the run lands in WORK/train/<--run-name>."""
     single = [line for line in _readme_torchrun_lines() if "--nnodes" not in line]
-    assert single, "the README has no one-machine torchrun line"
+    assert single, "docs/commands.md has no one-machine torchrun line"
     argv = shlex.split(single[0])
     assert argv[:3] == ["torchrun", "--nproc-per-node", "2"] and "work/" in argv
     work = _copy_scene(scene, tmp_path / "work")
@@ -248,7 +249,7 @@ def test_readme_torchrun_line_runs_as_typed(scene, tmp_path):
     manifest = json.loads((work / "train" / name / "manifest.json").read_text())
     assert manifest["status"] == "done" and manifest["distributed"]["world_size"] == 2
 
-    # the trap the README warns of: torchrun itself refuses --run before the module starts
+    # the trap the command reference warns of: torchrun itself refuses --run before the module starts
     trap = subprocess.run([str(TORCHRUN), "--nproc-per-node", "2", "-m", "scattercli", "train", str(work), "--run",
                            "x"], env=_env(), capture_output=True, text=True, timeout=120)
     assert trap.returncode == 2 and "ambiguous option: --run could match --run-path" in trap.stderr
@@ -258,7 +259,7 @@ def test_multi_node_example_parses_with_torchrun():
     from torch.distributed.run import get_args_parser
 
     multi = [line for line in _readme_torchrun_lines() if "--nnodes" in line]
-    assert multi, "the README has no multi-node torchrun example"
+    assert multi, "docs/commands.md has no multi-node torchrun example"
     args = get_args_parser().parse_args(shlex.split(multi[0])[1:])
     assert args.module and args.training_script == "scattercli" and args.rdzv_backend == "c10d"
     assert args.training_script_args[0] == "train" and "--run-name" in args.training_script_args

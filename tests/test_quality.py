@@ -5,7 +5,7 @@ reports the issue's full bars). What this asserts catches both known failures of
 medium that collapses to nothing leaves the clean render as foggy as 3dgs's (no clean-PSNR gain, no
 depth gain); a medium that swallows the scene loses the foggy images' PSNR and the clean image with it.
 The clean-PSNR margin asserted here is smaller than the issue's 8 dB, which the whole images of these
-samples do not reach (see the README's Results: the sky of gt/clean is hidden by the medium); under water
+samples do not reach (see docs/results.md: the sky of gt/clean is hidden by the medium); under water
 it is asserted over the surfaces, where the truth is observable at all.
 """
 

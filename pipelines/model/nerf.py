@@ -72,7 +72,7 @@ class NerfOptions(ModelOptions):
 
 
 # Without CUDA: a narrower, shallower network, fewer samples and rays, 1/17 of the paper's multiply-adds per
-# ray. Same maths, smaller numbers; still 0.7 s a step on the fog sample on 2 cores (README, `--model nerf`).
+# ray. Same maths, smaller numbers; still 0.7 s a step on the fog sample on 2 cores (docs/commands.md, `--model nerf`).
 CPU_DEFAULTS = NerfOptions(width=128, depth=4, samples=32, fine_samples=32, ray_batch=512)
 
 

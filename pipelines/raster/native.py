@@ -1,4 +1,6 @@
-"""Native CPU backend: csrc/rasterize_cpu.cpp, built on first use with torch.utils.cpp_extension.
+"""Native CPU backend: csrc/ (rasterize.h, the shared constants and SIMD / maths helpers; projection.cpp,
+forward.cpp, backward.cpp, one file per stage as gsplat splits its kernels; bindings.cpp), built on first
+use with torch.utils.cpp_extension.
 
 The build needs no user step: the first call compiles (ninja from this interpreter's environment) into
 $TORCH_EXTENSIONS_DIR/<name> or ~/.cache/scatter-recon/torch_extensions/<name>; later processes load
@@ -40,7 +42,8 @@ from torch import Tensor
 
 from .camera import Camera
 
-_SOURCE = Path(__file__).with_name("csrc") / "rasterize_cpu.cpp"
+_CSRC = Path(__file__).with_name("csrc")
+_SOURCES = [_CSRC / name for name in ("projection.cpp", "forward.cpp", "backward.cpp", "bindings.cpp")]
 _BASE_FLAGS = ["-O3", "-fopenmp", "-ffp-contract=off", "-std=c++17"]
 _lock = threading.Lock()
 _extension: ModuleType | None = None
@@ -98,7 +101,7 @@ def load_extension() -> ModuleType:
             name, flags = compile_flags()
             _extension = load(
                 name=name,
-                sources=[str(_SOURCE)],
+                sources=[str(path) for path in _SOURCES],
                 extra_cflags=flags,
                 extra_ldflags=["-fopenmp"],
                 build_directory=str(build_directory(name)),
@@ -215,18 +218,22 @@ def count_pairs(gaussians, camera: Camera, tile_size: int = 16) -> tuple[int, in
 
 
 def vectorisation_report() -> str:
-    """Recompile the source with -fopt-info-vec-optimized and return GCC's report (for the docs)."""
+    """Recompile the sources with -fopt-info-vec-optimized and return GCC's report (for the docs)."""
     from torch.utils.cpp_extension import include_paths
 
     _, flags = compile_flags()
     inc = [f"-I{p}" for p in include_paths()]
     py_inc = subprocess.run([sys.executable, "-c", "import sysconfig;print(sysconfig.get_paths()['include'])"],
                             capture_output=True, text=True, check=True).stdout.strip()
-    cmd = ["c++", *flags, "-fPIC", "-fopt-info-vec-optimized", "-DTORCH_EXTENSION_NAME=vecreport",
-           *inc, f"-I{py_inc}", "-c", str(_SOURCE), "-o", os.devnull]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    lines = [ln for ln in proc.stderr.splitlines() if "rasterize_cpu.cpp" in ln and "vectorized" in ln]
-    return "\n".join(lines) if proc.returncode == 0 else proc.stderr
+    lines = []
+    for source in _SOURCES[:-1]:  # the bindings hold no loops
+        cmd = ["c++", *flags, "-fPIC", "-fopt-info-vec-optimized", "-DTORCH_EXTENSION_NAME=vecreport",
+               *inc, f"-I{py_inc}", "-c", str(source), "-o", os.devnull]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            return proc.stderr
+        lines += [ln for ln in proc.stderr.splitlines() if ("csrc/" in ln and "vectorized" in ln)]
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

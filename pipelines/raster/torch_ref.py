@@ -35,7 +35,7 @@ from torch import Tensor
 
 from ..common.rotations import quat_to_rotmat
 
-# The constants of the maths above; rasterize_cpu.cpp repeats them and must stay in step.
+# The constants of the maths above; csrc/rasterize.h repeats them and must stay in step.
 EPS2D = 0.3  # px^2 added to the 2-D covariance diagonal
 FOV_CLAMP_MARGIN = 0.3  # x/z is clamped to (1 + margin) times the half field of view
 ALPHA_MIN = 1.0 / 255.0  # contributions below this are skipped

@@ -65,6 +65,22 @@ class Dataset:
             return list(range(len(self.views)))
         raise ValueError(f"unknown split {which!r}")
 
+    def depth_range(self, indices: list[int]) -> tuple[float, float]:
+        """One colour range for the depth maps of views ``indices``: the 2nd-98th percentile of the SfM
+        points' depths in those views (so every view shares a colour scale), or (0, 1) without points."""
+        wanted = set(indices)
+        depths = []
+        for track in self.tracks:
+            for v in track.view_indices:
+                if int(v) in wanted:
+                    m = np.asarray(self.views[int(v)].cam_from_world)
+                    depths.append(float(m[2, :3] @ track.xyz + m[2, 3]))
+        depths = np.asarray([d for d in depths if d > 0])
+        if len(depths) < 2:
+            return 0.0, 1.0
+        lo, hi = np.percentile(depths, [2, 98])
+        return float(lo), float(max(hi, lo + 1e-6))
+
 
 def find_model_dir(root: Path) -> Path:
     for candidate in (root / "sparse", root / "sparse" / "0"):

@@ -43,7 +43,8 @@ from ..metrics import mse, psnr
 from ..scene.views import DeviceImages, camera_from_view
 from . import distributed as ranks
 from .config import TrainConfig, comparable_config, model_spec, resolve, sh_degree_at, training_device, upgrade_record
-from .runs import CKPT_DIR, METRICS, POINT_CLOUD
+from .progress import Clock, size_text, stats_text
+from .runs import CKPT_DIR, METRICS, POINT_CLOUD, truncate_metrics
 from .session import Session, SigintFlag, new_session, parameters, restore
 from .validation import early_stop_update, evaluate, validation_loss, validation_views
 
@@ -52,10 +53,6 @@ class TrainingInterrupted(UserError):
     """Ctrl-C: a checkpoint was written; exit status 130 like any interrupted command."""
 
     exit_code = 130
-
-
-FORECAST_STEPS = 10  # steps timed (after the first) for the expected training time
-FORECAST_MIN_LEFT = 100  # ... printed when at least this many steps are left
 
 
 def run(cfg: TrainConfig) -> Path:
@@ -117,7 +114,7 @@ def _run_ranks(cfg: TrainConfig, device: torch.device, world: World) -> Path:
     if opened.resume_from is not None:
         start_step = restore(session, cfg, opened.resume_from, opened.config)
         if world.is_main:
-            _truncate_metrics(opened.dir / METRICS, start_step)
+            truncate_metrics(opened.dir / METRICS, start_step)
         info(f"train: resumed from {opened.resume_from.name} (step {start_step})")
     elif world.is_main:
         (opened.dir / METRICS).unlink(missing_ok=True)
@@ -217,7 +214,7 @@ def _announce(cfg: TrainConfig, world: World, opened: _Run, data: _Data, session
         batch_text = (f", {global_batch} views per step" + (f" ({world.size} ranks × {cfg.batch_size}, "
                       f"{world.backend})" if world.distributed else ""))
     view = data.dataset.views[0]
-    info(f"train: {cfg.model} on {device.type}, {_size_text(session.model)}, {len(data.train_idx)} train / "
+    info(f"train: {cfg.model} on {device.type}, {size_text(session.model)}, {len(data.train_idx)} train / "
          f"{len(data.test_idx)} test{val_text} views ({view.width}×{view.height}){batch_text}, "
          f"steps {start_step + 1}..{cfg.max_steps}, seed {cfg.seed}")
 
@@ -235,7 +232,7 @@ def _train(cfg: TrainConfig, world: World, opened: _Run, data: _Data, session: S
     """Steps ``start_step + 1 .. max_steps``, or until early stopping, the time budget or Ctrl-C."""
     result = _Result(final_eval={}, last_ckpt=opened.resume_from)
     trained_before = session.trained_s
-    clock = _Clock(cfg, start_step)
+    clock = Clock(cfg, start_step)
     kill_at = ranks.hook_kill_step(world)
     ckpt_dir = opened.dir / CKPT_DIR
     metrics_path = opened.dir / METRICS if world.is_main else Path(os.devnull)
@@ -271,7 +268,7 @@ def _train(cfg: TrainConfig, world: World, opened: _Run, data: _Data, session: S
                 row["elapsed_s"] = round(time.perf_counter() - t0, 3)
                 metrics_file.write(json.dumps(row) + "\n")
                 metrics_file.flush()
-                bar.update(task, stats=_stats_text(row))
+                bar.update(task, stats=stats_text(row))
             if step % cfg.checkpoint_every == 0 or last or interrupted:
                 if world.is_main:
                     result.last_ckpt = save_checkpoint(ckpt_dir, step, session.payload(
@@ -351,43 +348,8 @@ def _finish(cfg: TrainConfig, world: World, opened: _Run, data: _Data, session: 
     atomic.write_json(run_dir / MANIFEST, record)
     world.barrier("the end of the run")
     psnr_text = f", test PSNR {final_eval['test_psnr']:.2f} dB" if final_eval.get("test_psnr") is not None else ""
-    info(f"train: done, {_size_text(session.model)}{psnr_text} → {run_dir}")
+    info(f"train: done, {size_text(session.model)}{psnr_text} → {run_dir}")
     return run_dir
-
-
-class _Clock:
-    """The expected training time, printed once the rate settles: the clock starts after the first step
-    (which also builds kernels) and again when density control ends, from where the number of Gaussians,
-    and so the rate, stays put."""
-
-    def __init__(self, cfg: TrainConfig, start_step: int):
-        self.cfg = cfg
-        self.starts = {start_step + 1}
-        if cfg.densify.enabled and start_step + 1 < cfg.densify.refine_stop < cfg.max_steps:
-            self.starts.add(cfg.densify.refine_stop)
-        self.t = None
-
-    def tick(self, step: int, session: Session) -> None:
-        if step in self.starts:
-            self.t = time.perf_counter()
-        elif step - FORECAST_STEPS in self.starts and self.cfg.max_steps - step >= FORECAST_MIN_LEFT:
-            rate = FORECAST_STEPS / max(time.perf_counter() - self.t, 1e-9)
-            _forecast(self.cfg, step, rate, _size_text(session.model))
-
-
-def _forecast(cfg: TrainConfig, step: int, rate: float, size: str) -> None:
-    """One line with the expected training time at the rate of the last few steps."""
-    remaining = cfg.max_steps - step
-    minutes = remaining / rate / 60
-    text = f"train: {rate:.1f} it/s with {size}: about {minutes:.1f} min for the {remaining} steps left"
-    if cfg.densify.enabled and step < cfg.densify.refine_stop:
-        cap = f", at most {cfg.densify.max_gaussians}" if cfg.densify.max_gaussians else ""
-        text = (f"train: {rate:.1f} it/s with {size}: at least {minutes:.1f} min for the {remaining} "
-                f"steps left, more as density control adds Gaussians until step {cfg.densify.refine_stop}{cap} "
-                "(a second estimate follows then)")
-    if cfg.max_minutes is not None:
-        text += f"; stops after {cfg.max_minutes:g} min of training"
-    info(text)
 
 
 # ---- one step ----
@@ -513,31 +475,3 @@ def _seed_everything(seed: int) -> None:
 
 def _write_status(opened: _Run, status: str, **extra) -> None:
     atomic.write_json(opened.dir / MANIFEST, {**opened.record, "status": status, **extra})
-
-
-def _truncate_metrics(path: Path, step: int) -> None:
-    """Drop rows logged after ``step`` (they will be logged again by the resumed run)."""
-    if not path.exists():
-        return
-    rows = []
-    for line in path.read_text(encoding="utf-8").splitlines():
-        try:
-            if json.loads(line).get("step", 0) <= step:
-                rows.append(line)
-        except json.JSONDecodeError:
-            break  # a line cut short by a kill: everything after it is gone too
-    atomic.write_text(path, "".join(r + "\n" for r in rows))
-
-
-def _size_text(model) -> str:
-    """"N Gaussians", or the parameter count of a model without Gaussians."""
-    if model.gaussians is not None:
-        return f"{model.num_gaussians} Gaussians"
-    return f"{model.num_parameters} network parameters, {model.rays_per_step} rays per step"
-
-
-def _stats_text(row: dict[str, Any]) -> str:
-    text = f"loss {row['loss']:.4f}  PSNR {row['train_psnr']:.2f}  N {row['num_gaussians']}"
-    if row.get("test_psnr") is not None:
-        text += f"  test {row['test_psnr']:.2f} dB"
-    return text

@@ -8,11 +8,13 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 from pathlib import Path
 
 import torch
 
+from ..common import atomic
 from ..common.checkpoint import latest_checkpoint, load_checkpoint
 from ..common.errors import UserError
 from ..common.stage import MANIFEST, read_manifest
@@ -84,3 +86,17 @@ def load_run(run_dir: Path, device: torch.device | str = "cpu", *, load_images: 
     model.to(device)
     model.load_state_dict(data["model"])
     return model, dataset, cfg, int(data["step"])
+
+
+def truncate_metrics(path: Path, step: int) -> None:
+    """Drop rows logged after ``step`` (they will be logged again by the resumed run)."""
+    if not path.exists():
+        return
+    rows = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            if json.loads(line).get("step", 0) <= step:
+                rows.append(line)
+        except json.JSONDecodeError:
+            break  # a line cut short by a kill: everything after it is gone too
+    atomic.write_text(path, "".join(r + "\n" for r in rows))

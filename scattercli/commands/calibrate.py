@@ -6,6 +6,9 @@ from pathlib import Path
 
 import click
 
+from pipelines.calibrate import MATCHERS, MAX_FEATURES
+from pipelines.scene.enhance import METHODS
+
 from ..options import force_opt, images_arg, output_opt, seed_opt, threads_opt
 
 
@@ -14,16 +17,16 @@ from ..options import force_opt, images_arg, output_opt, seed_opt, threads_opt
 @output_opt("work", "Workspace folder (calibrate/ is written inside it).")
 @click.option("--colmap", "colmap_model", type=click.Path(path_type=Path), default=None,
               help="Import this COLMAP model (sparse folder, bin or txt) instead of running SfM.")
-@click.option("--matcher", type=click.Choice(["auto", "exhaustive", "sequential"]), default="auto", show_default=True,
+@click.option("--matcher", type=click.Choice(MATCHERS), default="auto", show_default=True,
               help="auto: sequential (a window of 10 plus loop closure by retrieval) when the names form a "
                    "numeric run or neighbouring photos are far more alike than distant ones; exhaustive "
                    "otherwise. The choice and its reason go in report.json.")
-@click.option("--enhance", type=click.Choice(["auto", "none", "wb", "clahe", "dehaze"]), default="auto",
+@click.option("--enhance", type=click.Choice(METHODS), default="auto",
               show_default=True,
               help="Enhance the photos for feature extraction only (training sees the originals): white "
                    "balance over the set, CLAHE on lightness, or haze-lines dehazing; auto decides per "
                    "photo from its colour cast and contrast. none: plain pycolmap SIFT.")
-@click.option("--max-features", type=int, default=2048, show_default=True,
+@click.option("--max-features", type=int, default=MAX_FEATURES, show_default=True,
               help="SIFT features per image (COLMAP's default is 8192); matching is quadratic in it.")
 @click.option("--second-pass/--no-second-pass", default=True, show_default=True,
               help="Retry images that did not register with permissive SIFT and matching.")
