@@ -449,7 +449,7 @@ def test_ctrl_c_cancels_pycolmap_and_leaves_no_stage(synthetic_radial, tmp_path)
 
     work = tmp_path / "work"
     code, stderr = _signal_calibrate(synthetic_radial["images"], work, signal.SIGINT)
-    assert code == 130 and "interrupted" in stderr
+    assert code == 130 and "interrupted" in stderr, (code, stderr)
     assert "Traceback" not in stderr
     assert not (work / "calibrate").exists()
     assert not list(work.glob(".calibrate.staging-*")), "the interrupted run left its staging folder"

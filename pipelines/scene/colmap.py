@@ -9,6 +9,7 @@ of pixel (i, j) is at (j + 0.5, i + 0.5)), as in COLMAP.
 from __future__ import annotations
 
 import shutil
+import signal
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -221,12 +222,29 @@ def in_worker(call, poll=None, interval: float = 0.25, seed: int = 0, cancellabl
     # Not a daemon: Python ends daemon threads at exit in the middle of their C++ frames, which aborts
     # the process; an ordinary thread is waited for.
     worker = threading.Thread(target=target, name="pycolmap", daemon=False)
+    # Python raises Ctrl-C's KeyboardInterrupt wherever the main thread is; one raised inside a __del__
+    # (which the progress bar's allocations can set off) is printed as "ignored" and lost, and the
+    # calibration would run on (a Ctrl-C test once exited 0 under a loaded test run; not reproduced). The
+    # flag keeps it: the loop raises it again at its next poll.
+    interrupted = threading.Event()
+    previous = None
+    if threading.current_thread() is threading.main_thread() and \
+            signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        def on_sigint(signum, frame):
+            interrupted.set()
+            raise KeyboardInterrupt
+
+        previous = signal.signal(signal.SIGINT, on_sigint)
     try:
         worker.start()  # a Ctrl-C can land inside start(), after the thread exists
         while worker.is_alive():
             worker.join(interval)
             if poll is not None:
                 poll()
+            if interrupted.is_set():
+                raise KeyboardInterrupt
+        if interrupted.is_set():
+            raise KeyboardInterrupt
     except KeyboardInterrupt:
         # Wait for pycolmap to wind down before the stage deletes its staging folder. Cancelling
         # feature extraction aborts the process (pycolmap 4.2), so only mapping, which can take
@@ -240,6 +258,9 @@ def in_worker(call, poll=None, interval: float = 0.25, seed: int = 0, cancellabl
             except KeyboardInterrupt:
                 pass
         raise
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
     if "error" in result:
         raise result["error"]
     return result.get("value")
