@@ -323,8 +323,10 @@ def _signal_calibrate(images: Path, work: Path, sig: int):
     while time.time() < deadline and not list(work.glob(".calibrate.staging-*/database.db")):
         time.sleep(0.02)
     assert list(work.glob(".calibrate.staging-*")), "calibrate never started writing"
+    running = proc.poll() is None
     os.kill(proc.pid, sig)
     _, stderr = proc.communicate(timeout=60)
+    assert running, "calibrate had already ended when the signal was sent"
     return proc.returncode, stderr.decode(errors="replace")
 
 
@@ -453,3 +455,35 @@ def test_ctrl_c_cancels_pycolmap_and_leaves_no_stage(synthetic_radial, tmp_path)
     assert "Traceback" not in stderr
     assert not (work / "calibrate").exists()
     assert not list(work.glob(".calibrate.staging-*")), "the interrupted run left its staging folder"
+
+
+def test_a_ctrl_c_that_python_drops_is_raised_at_the_next_pycolmap_call():
+    """A KeyboardInterrupt swallowed where it landed (as in a __del__) comes back at the next call, and when
+    the stage ends; outside the stage the usual handler is back."""
+    import os
+    import signal
+
+    from pipelines.scene import colmap
+
+    before = signal.getsignal(signal.SIGINT)
+    calls = []
+    with pytest.raises(KeyboardInterrupt):
+        with colmap.ctrl_c_kept():
+            try:
+                os.kill(os.getpid(), signal.SIGINT)
+                for _ in range(1000):  # the handler runs at a bytecode boundary
+                    pass
+            except KeyboardInterrupt:
+                pass  # dropped, as Python drops one raised in a __del__
+            colmap.in_worker(lambda token: calls.append(1))
+    assert calls == []  # the call never ran
+    with pytest.raises(KeyboardInterrupt):
+        with colmap.ctrl_c_kept():
+            try:
+                os.kill(os.getpid(), signal.SIGINT)
+                for _ in range(1000):
+                    pass
+            except KeyboardInterrupt:
+                pass
+    assert signal.getsignal(signal.SIGINT) is before
+    assert colmap.in_worker(lambda token: 7) == 7  # nothing left over
