@@ -89,8 +89,7 @@ def run(cfg: CalibrateConfig) -> Path:
         ctx.extra["summary"] = {k: report[k] for k in ("registered", "total", "num_points3D")}
         print_report(report)
 
-    with colmap_io.ctrl_c_kept():
-        out = run_stage(stage_dir, "calibrate", inputs, cfg, body, force=cfg.force)
+    out = run_stage(stage_dir, "calibrate", inputs, cfg, body, force=cfg.force)
     info(f"calibrate: outputs in {out} (images/, sparse/, report.json)")
     return out
 

@@ -95,20 +95,6 @@ def _default_verbosity():
     set_verbosity(0)
 
 
-@pytest.fixture(autouse=True)
-def _signal_handlers_restored():
-    """A test leaves the process's SIGINT and SIGTERM handlers as it found them: the subprocesses that later
-    tests start inherit an ignored signal, and a Ctrl-C test then waits on a child that cannot hear it."""
-    import signal
-
-    before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-    yield
-    changed = {sig.name: signal.getsignal(sig) for sig, handler in before.items() if signal.getsignal(sig) != handler}
-    for sig, handler in before.items():
-        signal.signal(sig, handler)
-    assert not changed, f"the test left signal handlers changed: {changed}"
-
-
 # The longest files first: with `--dist loadfile` each file runs on one worker, so a long file that is
 # handed out last would leave the other worker idle at the end.
 _LONGEST_FIRST = ("test_quality.py", "test_calibrate.py", "test_train.py", "test_nerf.py", "test_dehaze.py")

@@ -315,10 +315,15 @@ def _signal_calibrate(images: Path, work: Path, sig: int):
     import os
     import subprocess
     import sys
+    import signal
     import time
 
+    # A Ctrl-C from a terminal: the child starts with SIGINT's default action even when this test run was
+    # started as a background job (where the shell sets SIGINT to ignored and every child inherits it;
+    # calibrate then cannot hear SIGINT and runs to the end, as it did in two suite runs started so).
     proc = subprocess.Popen([sys.executable, "-m", "scattercli.main", "calibrate", str(images), "-o", str(work)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 60
     while time.time() < deadline and not list(work.glob(".calibrate.staging-*/database.db")):
         time.sleep(0.02)
@@ -456,34 +461,3 @@ def test_ctrl_c_cancels_pycolmap_and_leaves_no_stage(synthetic_radial, tmp_path)
     assert not (work / "calibrate").exists()
     assert not list(work.glob(".calibrate.staging-*")), "the interrupted run left its staging folder"
 
-
-def test_a_ctrl_c_that_python_drops_is_raised_at_the_next_pycolmap_call():
-    """A KeyboardInterrupt swallowed where it landed (as in a __del__) comes back at the next call, and when
-    the stage ends; outside the stage the usual handler is back."""
-    import os
-    import signal
-
-    from pipelines.scene import colmap
-
-    before = signal.getsignal(signal.SIGINT)
-    calls = []
-    with pytest.raises(KeyboardInterrupt):
-        with colmap.ctrl_c_kept():
-            try:
-                os.kill(os.getpid(), signal.SIGINT)
-                for _ in range(1000):  # the handler runs at a bytecode boundary
-                    pass
-            except KeyboardInterrupt:
-                pass  # dropped, as Python drops one raised in a __del__
-            colmap.in_worker(lambda token: calls.append(1))
-    assert calls == []  # the call never ran
-    with pytest.raises(KeyboardInterrupt):
-        with colmap.ctrl_c_kept():
-            try:
-                os.kill(os.getpid(), signal.SIGINT)
-                for _ in range(1000):
-                    pass
-            except KeyboardInterrupt:
-                pass
-    assert signal.getsignal(signal.SIGINT) is before
-    assert colmap.in_worker(lambda token: 7) == 7  # nothing left over

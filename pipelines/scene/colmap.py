@@ -9,9 +9,7 @@ of pixel (i, j) is at (j + 0.5, i + 0.5)), as in COLMAP.
 from __future__ import annotations
 
 import shutil
-import signal
 import threading
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -198,40 +196,6 @@ def open_database(database: Path):
     return pycolmap.Database.open(str(database))
 
 
-_INTERRUPTED = threading.Event()  # a Ctrl-C seen during `ctrl_c_kept`
-
-
-@contextmanager
-def ctrl_c_kept():
-    """For the length of a stage that drives pycolmap: Ctrl-C raises KeyboardInterrupt as usual, and is also
-    remembered, so that one Python could not deliver is raised at the next pycolmap call (or when the
-    stage ends). Python raises it wherever the main thread is; one raised inside a __del__ or a callback
-    that swallows errors is printed as "ignored" or dropped, and the stage would run on (a Ctrl-C test of
-    calibrate exited 0 in two fresh-clone suite runs of four; not reproduced alone)."""
-    if threading.current_thread() is not threading.main_thread() or \
-            signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
-        yield
-        return
-    _INTERRUPTED.clear()
-
-    def on_sigint(signum, frame):
-        _INTERRUPTED.set()
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGINT, on_sigint)
-    try:
-        yield
-        _raise_if_interrupted()
-    finally:
-        signal.signal(signal.SIGINT, previous)
-        _INTERRUPTED.clear()
-
-
-def _raise_if_interrupted() -> None:
-    if _INTERRUPTED.is_set():
-        raise KeyboardInterrupt
-
-
 def in_worker(call, poll=None, interval: float = 0.25, seed: int = 0, cancellable: bool = False):
     """Run a GIL-releasing pycolmap call in a worker thread; the main thread polls for progress.
 
@@ -257,15 +221,12 @@ def in_worker(call, poll=None, interval: float = 0.25, seed: int = 0, cancellabl
     # Not a daemon: Python ends daemon threads at exit in the middle of their C++ frames, which aborts
     # the process; an ordinary thread is waited for.
     worker = threading.Thread(target=target, name="pycolmap", daemon=False)
-    _raise_if_interrupted()
     try:
         worker.start()  # a Ctrl-C can land inside start(), after the thread exists
         while worker.is_alive():
             worker.join(interval)
             if poll is not None:
                 poll()
-            _raise_if_interrupted()
-        _raise_if_interrupted()
     except KeyboardInterrupt:
         # Wait for pycolmap to wind down before the stage deletes its staging folder. Cancelling
         # feature extraction aborts the process (pycolmap 4.2), so only mapping, which can take
