@@ -43,8 +43,8 @@ from .common.workspace import default_gt_dir
 
 PSNR_CAP = 100.0  # dB: the PSNR of an MSE of 1e-10 and below
 METRIC_KEYS = ("psnr", "ssim", "lpips", "delta_psnr", "psnr_std", "color_var", "depth_var", "anchors",
-               "gt_clean_psnr", "gt_clean_ssim", "gt_clean_psnr_surfaces", "gt_depth_absrel", "gt_depth_fraction",
-               "airlight_err")
+               "gt_clean_psnr", "gt_clean_ssim", "gt_clean_psnr_surfaces", "gt_oracle_psnr_surfaces",
+               "gt_depth_absrel", "gt_depth_fraction", "airlight_err")
 
 
 @dataclass
@@ -128,7 +128,7 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
             if lpips is not None and min(rgb.shape[:2]) >= LPIPS_MIN_SIDE:
                 row["lpips"] = float(lpips(rgb, photo))
             if gt_dir is not None:
-                row.update(_gt_view(clean, depth.numpy(), gt_dir, view.name))
+                row.update(_gt_view(clean, depth.numpy(), gt_dir, view.name, photo.numpy()))
             per_view.append(row)
             if keep_images:
                 images[view.name] = {"input": photo.numpy(), "render": rgb.numpy(), "clean": clean.numpy(),
@@ -166,8 +166,8 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
                                                   min_views=min_views))
     metrics["anchors"] = len(tracks)
     if gt_dir is not None:
-        for key in ("gt_clean_psnr", "gt_clean_ssim", "gt_clean_psnr_surfaces", "gt_depth_absrel",
-                    "gt_depth_fraction"):
+        for key in ("gt_clean_psnr", "gt_clean_ssim", "gt_clean_psnr_surfaces", "gt_oracle_psnr_surfaces",
+                    "gt_depth_absrel", "gt_depth_fraction"):
             metrics[key] = _mean(per_view, key)
         truth = read_gt_airlight(gt_dir)
         info_json = model.artifacts().get("medium.json")
@@ -181,10 +181,12 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
     return Scores(metrics=metrics, per_view=per_view, images=images)
 
 
-def _gt_view(clean: torch.Tensor, depth: np.ndarray, gt_dir: Path, name: str) -> dict[str, Any]:
-    """One test view's clean render and depth against its ground truth."""
+def _gt_view(clean: torch.Tensor, depth: np.ndarray, gt_dir: Path, name: str,
+             photo: np.ndarray | None = None) -> dict[str, Any]:
+    """One test view's clean render and depth against its ground truth; with the scene's t and S, also the
+    oracle: the photo inverted with the true medium, on the same surfaces."""
     from .losses import ssim
-    from .metrics.groundtruth import depth_absrel, read_gt_clean, read_gt_depth
+    from .metrics.groundtruth import depth_absrel, oracle_clean, read_gt_array, read_gt_clean, read_gt_depth
 
     out: dict[str, Any] = {}
     height, width = clean.shape[:2]
@@ -197,6 +199,11 @@ def _gt_view(clean: torch.Tensor, depth: np.ndarray, gt_dir: Path, name: str) ->
         if true_depth is not None and np.isfinite(true_depth).any():
             surfaces = torch.from_numpy(np.isfinite(true_depth))
             out["gt_clean_psnr_surfaces"] = psnr_capped(clean[surfaces], truth_t[surfaces])
+            trans = gt_at_size(read_gt_array(gt_dir, "transmission", name), height, width, gt_dir, name)
+            inscatter = gt_at_size(read_gt_array(gt_dir, "inscatter", name), height, width, gt_dir, name)
+            if photo is not None and trans is not None and inscatter is not None:
+                oracle = torch.from_numpy(oracle_clean(photo, trans, inscatter)).float()
+                out["gt_oracle_psnr_surfaces"] = psnr_capped(oracle[surfaces], truth_t[surfaces])
     if true_depth is not None:
         absrel, fraction = depth_absrel(depth, true_depth, depth > 0)
         out["gt_depth_absrel"], out["gt_depth_fraction"] = absrel, fraction

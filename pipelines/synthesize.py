@@ -5,6 +5,8 @@
     OUT/gt/clean/<name>.png         medium-free radiance J
     OUT/gt/depth/<name>.npy         float32 camera z-depth [H, W], inf where the ray hits nothing
     OUT/gt/transmission/<name>.npy  float32 [H, W, 3] transmittance
+    OUT/gt/inscatter/<name>.npy     float32 [H, W, 3] in-scattered light S = I − J t (``inscatter``), so that
+                                    the photo inverted with the true medium, (I − S) / t, is the oracle
     OUT/gt/medium.json              preset, airlight and every medium parameter
     OUT/metadata.json               every parameter, seeds, scene radius, versions
 
@@ -71,6 +73,7 @@ class SynthConfig:
     sun_color: Vec3 = (0.65, 0.63, 0.60)
     ambient: Vec3 = (0.33, 0.35, 0.38)
     sky: Vec3 = (0.62, 0.72, 0.86)               # clean radiance of rays that hit nothing
+    ground_half: float = 7.0                     # the ground plane reaches this far from the centre
     # medium (None: the preset's default)
     density: Optional[float] = None              # fog σ0 at z = 0, per scene unit
     height_scale: Optional[float] = None         # fog H
@@ -86,6 +89,7 @@ class SynthConfig:
     far: Optional[float] = None                  # fog: far bound for background rays
     # outputs
     gt: str = "all"                              # "all" | "test": depth/transmission for test views only
+    inscatter: bool = False                      # also write gt/inscatter/ for the views with gt depth
     num_points: int = 1500                       # surface points in sparse/0
     seed: int = 0                                # draws the surface points
     noise_std: float = 0.0                       # Gaussian sensor noise on images/, in [0, 1] units
@@ -136,6 +140,7 @@ def validate(cfg: SynthConfig) -> dict[str, object]:
     _check(cfg.orbit_radius > 0, f"--orbit-radius must be > 0 (got {cfg.orbit_radius:g})")
     _check(cfg.orbit_height - cfg.height_wobble > 0.05, "--orbit-height minus --height-wobble must stay above the ground")
     _check(0 < cfg.arc, f"--arc must be > 0 degrees (got {cfg.arc:g})")
+    _check(cfg.ground_half > 0, f"--ground-half must be > 0 (got {cfg.ground_half:g})")
     _check(np.linalg.norm(cfg.sun_dir) > 0, "--sun-dir must not be zero")
     for name in ("sun_color", "ambient", "sky"):
         _nonneg(name.replace("_", "-"), getattr(cfg, name))
@@ -264,7 +269,7 @@ def run(cfg: SynthConfig) -> Path:
         raise UserError(f"cannot write here ({exc.strerror or exc})", out) from None
 
     try:
-        scene = default_scene()
+        scene = default_scene(cfg.ground_half)
         cameras = build_cameras(cfg)
         lighting = build_lighting(cfg)
         medium = build_medium(cfg.preset, medium_params)
@@ -285,6 +290,8 @@ def run(cfg: SynthConfig) -> Path:
                 if i in gt_views:
                     _write_npy(staging / "gt" / "depth" / f"{stem}.npy", view.depth.astype(np.float32))
                     _write_npy(staging / "gt" / "transmission" / f"{stem}.npy", view.transmittance.astype(np.float32))
+                    if cfg.inscatter:
+                        _write_npy(staging / "gt" / "inscatter" / f"{stem}.npy", view.inscatter.astype(np.float32))
                 depths.append(view.depth)
                 cleans.append(view.clean)
                 bar.advance(task)

@@ -348,3 +348,33 @@ def test_ground_truth_beside_the_photos_scores_only_an_imported_model(scene, tmp
     record["config"]["colmap"] = str(_sparse(scene))
     write_json(work / "calibrate" / "manifest.json", record)
     assert default_gt_dir(work) == (scene / "gt", None)
+
+
+def test_eval_scores_the_oracle_where_the_scene_has_its_inscatter(tmp_path):
+    """gt_oracle_psnr_surfaces: the photo inverted with the scene's t and S, over the pixels with a surface;
+    left out for a scene without gt/inscatter."""
+    import cv2
+    import torch
+
+    from pipelines.evaluate import _gt_view
+
+    rng = np.random.default_rng(0)
+    clean = np.round(rng.uniform(0.1, 0.9, (12, 16, 3)) * 255) / 255
+    t = np.full((12, 16, 3), 0.5, np.float32)
+    inscatter = np.full((12, 16, 3), 0.3, np.float32)
+    depth = np.full((12, 16), 4.0, np.float32)
+    depth[:3] = np.inf  # sky rows
+    photo = np.round((clean * t + inscatter) * 255) / 255
+    gt = tmp_path / "gt"
+    for sub in ("clean", "depth", "transmission", "inscatter"):
+        (gt / sub).mkdir(parents=True)
+    cv2.imwrite(str(gt / "clean" / "v.png"), np.round(clean[..., ::-1] * 255).astype(np.uint8))
+    np.save(gt / "depth" / "v.npy", depth)
+    np.save(gt / "transmission" / "v.npy", t)
+    render = torch.from_numpy(clean * 0 + 0.5).float()
+    without = _gt_view(render, depth, gt, "v.png", photo.astype(np.float32))
+    assert "gt_oracle_psnr_surfaces" not in without and without["gt_clean_psnr_surfaces"] < 15
+    np.save(gt / "inscatter" / "v.npy", inscatter)
+    scored = _gt_view(render, depth, gt, "v.png", photo.astype(np.float32))
+    # the 8-bit photo's rounding, doubled by 1 / t: about 50 dB, far above the grey render
+    assert 45 < scored["gt_oracle_psnr_surfaces"] < 100

@@ -410,3 +410,66 @@ def test_sample_data_is_what_the_readme_commands_make(tmp_path: Path, name: str,
         else:
             assert made[rel] == shipped[rel], rel
     assert len(meta["test_images"]) >= 3 and set(meta["gt_depth_transmission_images"]) == set(meta["test_images"])
+
+
+# ---------------------------------------------------------------- the generalisation sweep's settings
+
+TINY = dict(views=2, size=(48, 36), num_points=0)
+
+
+def _mean_transmission(scene: Path) -> float:
+    return float(np.mean([np.load(p) for p in sorted((scene / "gt" / "transmission").glob("*.npy"))]))
+
+
+def test_denser_and_homogeneous_fog_lower_the_transmission(tmp_path: Path):
+    light = run(SynthConfig(out=tmp_path / "light", preset="fog", density=0.03, **TINY))
+    dense = run(SynthConfig(out=tmp_path / "dense", preset="fog", density=0.2, **TINY))
+    flat = run(SynthConfig(out=tmp_path / "flat", preset="fog", density=0.2, height_scale=1e6, **TINY))
+    t_light, t_dense, t_flat = map(_mean_transmission, (light, dense, flat))
+    assert t_light > t_dense > t_flat  # thicker fog, and no thinning with height, hide more
+    assert t_light > 0.5 and t_flat < 0.4
+
+
+def test_a_sky_without_radiance_is_black_in_the_clean_image(tmp_path: Path):
+    scene = run(SynthConfig(out=tmp_path / "dark", preset="fog", sky=(0.0, 0.0, 0.0), **TINY))
+    depth = np.load(scene / "gt" / "depth" / "0000.npy")
+    clean = read_rgb(scene / "gt" / "clean" / "0000.png")
+    observed = read_rgb(scene / "images" / "0000.png")
+    assert np.isinf(depth).sum() > 50  # the view has sky
+    assert clean[np.isinf(depth)].max() == 0 and observed[np.isinf(depth)].min() > 0.2  # the fog still glows
+
+
+def test_a_larger_ground_reaches_farther(tmp_path: Path):
+    small = run(SynthConfig(out=tmp_path / "small", preset="fog", ground_half=7.0, **TINY))
+    large = run(SynthConfig(out=tmp_path / "large", preset="fog", ground_half=20.0, **TINY))
+    d_small, d_large = (np.load(s / "gt" / "depth" / "0000.npy") for s in (small, large))
+    assert np.isinf(d_large).sum() < np.isinf(d_small).sum()
+    assert np.nanmax(np.where(np.isfinite(d_large), d_large, np.nan)) > \
+        1.5 * np.nanmax(np.where(np.isfinite(d_small), d_small, np.nan))
+
+
+def test_the_saved_inscatter_makes_the_oracle_exact(tmp_path: Path):
+    """I = J t + S: the view's own float numbers invert exactly; the 8-bit photo inverts to within its
+    quantisation divided by t."""
+    from pipelines.metrics.groundtruth import oracle_clean
+    from pipelines.synth.render import render_view
+    from pipelines.synthesize import build_cameras, build_lighting, build_medium, validate
+    from pipelines.synth.scene import default_scene
+
+    cfg = SynthConfig(out=tmp_path / "o", preset="fog", density=0.12, inscatter=True, **TINY)
+    view = render_view(default_scene(), build_lighting(cfg), build_cameras(cfg)[0],
+                       build_medium("fog", validate(cfg)))
+    inverted = (view.observed - view.inscatter) / view.transmittance
+    seen = view.transmittance > 0.05  # float32 rounding of I and S, divided by t
+    assert seen.mean() > 0.5 and np.abs(inverted - view.clean)[seen].max() < 1e-4
+    scene = run(cfg)
+    depth = np.load(scene / "gt" / "depth" / "0000.npy")
+    t = np.load(scene / "gt" / "transmission" / "0000.npy")
+    oracle = oracle_clean(read_rgb(scene / "images" / "0000.png"), t,
+                          np.load(scene / "gt" / "inscatter" / "0000.npy"))
+    surfaces = np.isfinite(depth)
+    error = np.abs(oracle - read_rgb(scene / "gt" / "clean" / "0000.png"))[surfaces]
+    assert (error <= (0.5 / 255) / t[surfaces] + 0.5 / 255 + 1e-6).all()
+    # and without --inscatter nothing more is written (the sample scenes stay as they are)
+    plain = run(replace(cfg, out=tmp_path / "plain", inscatter=False))
+    assert not (plain / "gt" / "inscatter").exists()

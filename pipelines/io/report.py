@@ -49,6 +49,8 @@ _KNOWN: dict[str, tuple[str, str, str, str]] = {
     "anchors": ("SfM anchors used for consistency", "count", "", "int"),
     "gt_clean_psnr": ("Clean render vs ground truth, PSNR", "dB", UP, "db"),
     "gt_clean_psnr_surfaces": ("Clean render vs ground truth, PSNR on surfaces", "dB", UP, "db"),
+    "gt_oracle_psnr_surfaces": ("The photos inverted with the true medium, PSNR on surfaces (the oracle)", "dB", UP,
+                                "db"),
     "gt_clean_ssim": ("Clean render vs ground truth, SSIM", "", UP, "ratio"),
     "gt_depth_absrel": ("Depth vs ground truth, AbsRel", "", DOWN, "ratio"),
     "gt_depth_fraction": ("Fraction of true-depth pixels the render hits", "", UP, "ratio"),

@@ -3,6 +3,7 @@
     SCENE/gt/clean/<name>.png   medium-free radiance J (black where the ray hits nothing)
     SCENE/gt/depth/<name>.npy   camera z-depth, inf where the ray hits nothing
     SCENE/gt/medium.json        ``airlight`` (the veiling light for water)
+    SCENE/gt/transmission/<name>.npy, SCENE/gt/inscatter/<name>.npy   t and S of I = J t + S (the oracle)
 """
 
 from __future__ import annotations
@@ -28,6 +29,22 @@ def read_gt_depth(gt_dir: Path, name: str) -> np.ndarray | None:  # [H, W] float
         return None
     depth = np.load(path, allow_pickle=False)
     return depth[..., 0] if depth.ndim == 3 else depth
+
+
+def read_gt_array(gt_dir: Path, kind: str, name: str) -> np.ndarray | None:  # [H, W, 3] float32
+    """``gt/<kind>/<name>.npy`` (kind: transmission or inscatter), or None when the scene has none."""
+    path = Path(gt_dir) / kind / (Path(name).stem + ".npy")
+    if not path.is_file():
+        return None
+    value = np.load(path, allow_pickle=False).astype(np.float32)
+    return np.repeat(value[..., None], 3, axis=-1) if value.ndim == 2 else value
+
+
+def oracle_clean(photo: np.ndarray, transmission: np.ndarray, inscatter: np.ndarray,
+                 t_min: float = 1e-3) -> np.ndarray:  # each [H, W, 3] -> [H, W, 3] in [0, 1]
+    """The photo inverted with the true medium: J = (I − S) / t, clipped to [0, 1]. On the 8-bit photo this
+    is what a perfect method could recover; quantisation and noise, amplified by 1 / t, are what is left."""
+    return np.clip((np.asarray(photo, np.float64) - inscatter) / np.maximum(transmission, t_min), 0.0, 1.0)
 
 
 def read_gt_airlight(gt_dir: Path) -> np.ndarray | None:  # [3]

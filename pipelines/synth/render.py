@@ -28,6 +28,7 @@ class ViewRender:
     clean: np.ndarray          # [H, W, 3] float32, J (medium-free radiance)
     depth: np.ndarray          # [H, W] float32 camera z-depth, inf where the ray hits nothing
     transmittance: np.ndarray  # [H, W, 3] float32
+    inscatter: np.ndarray      # [H, W, 3] float32, S = I − J t: the light the medium adds (I before noise)
 
 
 @functools.lru_cache(maxsize=64)
@@ -77,6 +78,7 @@ def render_view(scene: Scene, lighting: Lighting, camera: Camera, medium, chunk:
     clean = np.empty((n, 3), np.float32)
     depth = np.empty(n, np.float32)
     trans = np.empty((n, 3), np.float32)
+    inscatter = np.empty((n, 3), np.float32)
     sun = np.asarray(lighting.sun_dir, float)
     footprint = np.full(n, 1.0 / camera.fx)
     for start in range(0, n, chunk):
@@ -94,10 +96,12 @@ def render_view(scene: Scene, lighting: Lighting, camera: Camera, medium, chunk:
         clean[sl] = j
         depth[sl] = np.where(hit, t * z_per_unit[sl], np.inf)
         trans[sl] = tr
+        inscatter[sl] = obs - j * tr
     shape = (camera.height, camera.width)
     return ViewRender(
         observed=observed.reshape(*shape, 3),
         clean=clean.reshape(*shape, 3),
         depth=depth.reshape(shape),
         transmittance=trans.reshape(*shape, 3),
+        inscatter=inscatter.reshape(*shape, 3),
     )

@@ -246,11 +246,12 @@ class Scene:
         }
 
 
-def default_scene() -> Scene:
-    """A ground plane with boxes, spheres and upright planes at several depths, every surface textured.
+def default_scene(ground_half: float = 7.0) -> Scene:
+    """A ground plane (``ground_half`` from the centre to each edge) with boxes, spheres and upright planes
+    at several depths, every surface textured.
 
     Cameras look from −y towards +y; the upright planes stand at the back, so some rays pass them and
-    leave the scene (background).
+    leave the scene (background). A larger ground reaches farther into the medium behind the objects.
     """
     textures = {
         "ground": TextureSpec("grass+moon+gravel+clock", tint=(0.85, 0.8, 0.65), contrast=1.4),
@@ -265,7 +266,7 @@ def default_scene() -> Scene:
         "text": TextureSpec("text", tint=(0.9, 0.95, 0.7), contrast=1.2),
     }
     primitives = (
-        GroundPlane(half=7.0, material=Material("ground", 7.0), sample_half=4.0),
+        GroundPlane(half=ground_half, material=Material("ground", 7.0), sample_half=4.0),
         Box((-1.3, 0.2), (1.2, 1.2, 1.2), 20.0, Material("brick", 1.2)),
         Box((1.5, -0.5), (1.0, 1.6, 0.8), -15.0, Material("coffee", 1.6)),
         Box((0.1, 1.6), (0.8, 0.8, 1.8), 35.0, Material("text", 0.9)),

@@ -49,6 +49,8 @@ def _size(text: str) -> tuple[int, int]:
 @click.option("--sun-color", default="0.65,0.63,0.6", show_default=True, help="Sun radiance r,g,b.")
 @click.option("--ambient", default="0.33,0.35,0.38", show_default=True, help="Ambient light on surfaces r,g,b.")
 @click.option("--sky", default="0.62,0.72,0.86", show_default=True, help="Clean radiance of rays that hit nothing r,g,b.")
+@click.option("--ground-half", type=float, default=7.0, show_default=True,
+              help="The ground plane reaches this far from the scene centre (farther: more ground deep in the medium).")
 @click.option("--density", type=float, default=None, help="Fog extinction σ0 at the ground, per unit [preset: 0.06].")
 @click.option("--height-scale", type=float, default=None, help="Fog height scale H [2.0].")
 @click.option("--airlight", default=None, help="Fog airlight A, r,g,b [0.72,0.75,0.8].")
@@ -62,6 +64,8 @@ def _size(text: str) -> tuple[int, int]:
 @click.option("--march-steps", type=int, default=None, help="Fog: samples per ray for the sun term [32].")
 @click.option("--far", type=float, default=None, help="Fog: far bound of background rays [40].")
 @click.option("--gt", default="all", show_default=True, help="all, or test: gt depth/transmission only for every 8th view.")
+@click.option("--inscatter", is_flag=True,
+              help="Also write gt/inscatter/ (S = I − J t), so that (I − S) / t inverts a photo with the true medium.")
 @click.option("--num-points", type=int, default=1500, show_default=True, help="Tracked surface points in sparse/0.")
 @seed_opt
 @click.option("--noise-std", type=float, default=0.0, show_default=True, help="Gaussian sensor noise std on images/ (0–1 units).")
