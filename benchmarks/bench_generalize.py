@@ -1,0 +1,226 @@
+"""Does the medium come off scenes nobody tuned it on? A sweep of synthetic scenes made with other settings
+than the samples, 3dgs against hybrid on each, and the oracle.
+
+    .venv/bin/python benchmarks/bench_generalize.py                      # the sweep (~30 min on 2 cores)
+    .venv/bin/python benchmarks/bench_generalize.py --scenes fog-dark-sky,water-murky --models hybrid
+    .venv/bin/python benchmarks/bench_generalize.py --full              # the record: 320×240, 30 views, 3000 steps
+    .venv/bin/python benchmarks/bench_generalize.py --train-args "--medium-tv 0"   # a change, on every scene
+
+The scenes (`SCENES`) cover what users meet: fog from light (extinction 0.03 at the ground) to dense (0.2),
+homogeneous and height-dependent (scale height 1 to 5), sun in-scatter from none to strong with
+Henyey–Greenstein g from 0.3 to 0.8, a sky with its own clean radiance and one with none, cameras near and
+far so that the ground runs from near to about 3× the object distance, water from clear to murky with
+several β_D / β_B / veiling lights, clear air, sensor noise and other seeds. Each is made once with `synth`
+(`--inscatter`, so that the oracle can invert its photos) and cached under ``--cache`` with its poses
+imported and seeded; changed settings make it again.
+
+For every scene each model trains with the same poses, steps and seed (``--force``: the code may have
+changed since the cached run) and is scored by `eval --gt`: test PSNR on the foggy photos, clean PSNR on the
+surfaces (pixels whose true depth is finite), depth AbsRel, the airlight (veiling light) error, training
+time. The oracle is the test photos inverted with the true medium, (I − S) / t, scored the same way: what a
+perfect method could recover from those 8-bit photos. One JSON line per scene, then one summary line per
+kind of scene (median and worst) with the goals of issue 21 checked.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import shlex
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+CLI = [sys.executable, "-m", "scattercli"]
+
+# name -> (kind, synth options beyond the mode's size and views). Nothing here is a sample's setting.
+SCENES: dict[str, tuple[str, dict[str, object]]] = {
+    "fog-light": ("fog", {"density": 0.03, "height-scale": 2.0, "sun-scatter": 2.0, "hg-g": 0.6}),
+    "fog-homogeneous": ("fog", {"density": 0.1, "height-scale": 1000.0, "sun-scatter": 0.0,
+                                "airlight": "0.8,0.8,0.82"}),
+    "fog-low-strong-sun": ("fog", {"density": 0.08, "height-scale": 1.0, "sun-scatter": 4.0, "hg-g": 0.8}),
+    "fog-high-weak-sun": ("fog", {"density": 0.1, "height-scale": 5.0, "sun-scatter": 1.0, "hg-g": 0.3,
+                                  "airlight": "0.6,0.65,0.7"}),
+    # like the hidden scene that failed: a sky of no radiance of its own, ground to about twice the distance
+    "fog-dark-sky": ("fog", {"density": 0.12, "height-scale": 2.5, "sun-scatter": 2.0, "hg-g": 0.7,
+                             "sky": "0,0,0", "ground-half": 14.0}),
+    "fog-far-ground": ("fog", {"density": 0.06, "height-scale": 3.0, "orbit-radius": 9.0, "ground-half": 20.0,
+                               "seed": 1}),
+    "fog-near-dense": ("fog", {"density": 0.2, "height-scale": 3.0, "orbit-radius": 4.5, "noise-std": 0.01,
+                               "noise-seed": 2}),
+    "fog-noisy": ("fog", {"density": 0.08, "height-scale": 2.0, "noise-std": 0.02, "noise-seed": 3, "seed": 2,
+                          "sky": "0.5,0.55,0.6"}),
+    "water-clear": ("water", {"beta-d": "0.08,0.04,0.03", "beta-b": "0.1,0.05,0.04"}),
+    "water-murky": ("water", {"beta-d": "0.5,0.2,0.15", "beta-b": "0.55,0.3,0.2", "veil": "0.1,0.3,0.35"}),
+    "water-green": ("water", {"beta-d": "0.3,0.12,0.08", "beta-b": "0.25,0.11,0.07", "veil": "0.05,0.25,0.2",
+                              "seed": 3}),
+    "water-far-noisy": ("water", {"beta-d": "0.2,0.09,0.06", "beta-b": "0.22,0.12,0.09", "orbit-radius": 8.0,
+                                  "ground-half": 16.0, "noise-std": 0.01, "noise-seed": 4}),
+    "clear": ("clear", {}),
+    "clear-far": ("clear", {"orbit-radius": 8.5, "ground-half": 16.0, "seed": 4}),
+}
+MODES = {  # views, size, steps
+    "sweep": (20, "160x120", 1000),
+    "full": (30, "320x240", 3000),
+}
+PRESET = {"fog": "fog", "water": "underwater", "clear": "clear"}
+
+
+def _cli(*args: str, quiet: bool = True) -> None:
+    subprocess.run([*CLI, *(["-q"] if quiet else []), *args], cwd=REPO, check=True)
+
+
+def make_scene(cache: Path, name: str, mode: str) -> tuple[Path, Path]:
+    """(scene folder, its workspace with calibrate and seed done), made once per settings."""
+    kind, options = SCENES[name]
+    views, size, _ = MODES[mode]
+    args = ["--preset", PRESET[kind], "--views", str(views), "--size", size, "--gt", "test", "--inscatter",
+            *(part for key, value in options.items() for part in (f"--{key}", str(value)))]
+    digest = hashlib.sha256(" ".join(args).encode()).hexdigest()[:10]
+    scene, work = cache / f"{name}-{mode}-{digest}" / "scene", cache / f"{name}-{mode}-{digest}" / "work"
+    if not (scene / "metadata.json").exists():
+        _cli("synth", str(scene), *args, "--overwrite")
+    _cli("calibrate", str(scene / "images"), "-o", str(work), "--colmap", str(scene / "sparse" / "0"))
+    _cli("seed", str(work))
+    return scene, work
+
+
+def train_and_score(scene: Path, work: Path, kind: str, model: str, steps: int, seed: int, extra: list[str],
+                    reuse: bool) -> dict[str, object]:
+    medium = [] if model in ("3dgs", "nerf") else ["--medium", "water" if kind == "water" else "fog"]
+    t0 = time.perf_counter()
+    _cli("train", str(work), "--model", model, "--run", model, "--max-steps", str(steps), "--seed", str(seed),
+         "--eval-every", "0", "--checkpoint-every", str(steps), *medium, *extra, *([] if reuse else ["--force"]))
+    wall = time.perf_counter() - t0
+    _cli("eval", str(work), "--run", model, "--gt", str(scene / "gt"), "--no-lpips", "--force")
+    metrics = json.loads((work / "eval" / model / "metrics.json").read_text())
+    manifest = json.loads((work / "train" / model / "manifest.json").read_text())
+    return {"test_psnr": metrics.get("psnr"), "clean_surfaces": metrics.get("gt_clean_psnr_surfaces"),
+            "clean": metrics.get("gt_clean_psnr"), "absrel": metrics.get("gt_depth_absrel"),
+            "airlight_err": metrics.get("airlight_err"), "oracle_surfaces": metrics.get("gt_oracle_psnr_surfaces"),
+            "train_s": manifest["result"]["train_s"], "wall_s": round(wall, 1),
+            "step_ms": round(1000 * manifest["result"]["train_s"] / max(manifest["result"]["steps"], 1), 2)}
+
+
+def _round(value):
+    return round(value, 4) if isinstance(value, float) else value
+
+
+def scene_line(name: str, kind: str, rows: dict[str, dict]) -> dict[str, object]:
+    line: dict[str, object] = {"bench": "generalize", "scene": name, "kind": kind,
+                               "settings": SCENES[name][1], **{m: {k: _round(v) for k, v in r.items()}
+                                                               for m, r in rows.items()}}
+    base, hyb = rows.get("3dgs"), rows.get("hybrid")
+    oracle = next((r["oracle_surfaces"] for r in rows.values() if r.get("oracle_surfaces") is not None), None)
+    line["oracle_surfaces"] = _round(oracle)
+    if base and hyb:
+        line["clean_gain"] = _round(hyb["clean_surfaces"] - base["clean_surfaces"])
+        line["test_psnr_diff"] = _round(hyb["test_psnr"] - base["test_psnr"])
+        line["absrel_better"] = hyb["absrel"] is not None and base["absrel"] is not None and \
+            hyb["absrel"] < base["absrel"]
+        line["step_time_ratio"] = _round(hyb["step_ms"] / base["step_ms"])
+    if hyb and oracle is not None:
+        line["oracle_gap"] = _round(oracle - hyb["clean_surfaces"])
+    return line
+
+
+GOALS = {"fog": 6.0, "water": 5.0}  # median clean gain on the surfaces, hybrid against 3dgs (dB)
+
+
+def summary(kind: str, lines: list[dict]) -> dict[str, object]:
+    """Median and worst of a kind of scene, and the goals of issue 21 checked."""
+    out: dict[str, object] = {"bench": "generalize_summary", "kind": kind, "scenes": len(lines)}
+
+    def stat(key: str, sub: str | None = None):
+        values = [(l[sub][key] if sub else l[key]) for l in lines if (l.get(sub, {}) if sub else l).get(key) is not None]
+        return values
+
+    gains = stat("clean_gain")
+    if gains:
+        out.update(clean_gain_median=_round(statistics.median(gains)), clean_gain_worst=_round(min(gains)),
+                   worst_scene=min(lines, key=lambda l: l.get("clean_gain", 1e9))["scene"])
+    diffs = stat("test_psnr_diff")
+    if diffs:
+        out.update(test_psnr_diff_worst=_round(min(diffs)), test_psnr_diff_median=_round(statistics.median(diffs)))
+    errors = stat("airlight_err", "hybrid")
+    if errors:
+        out["airlight_err_median"] = _round(statistics.median(errors))
+    better = [l["absrel_better"] for l in lines if "absrel_better" in l]
+    if better:
+        out["absrel_better"] = f"{sum(better)}/{len(better)}"
+    gaps = stat("oracle_gap")
+    if gaps:
+        out["oracle_gap_median"] = _round(statistics.median(gaps))
+    ratios = stat("step_time_ratio")
+    if ratios:
+        out["step_time_ratio_median"] = _round(statistics.median(ratios))
+    goals: dict[str, bool] = {}
+    if kind in GOALS and gains:
+        goals["median_gain"] = statistics.median(gains) >= GOALS[kind]
+        goals["worst_gain_3db"] = min(gains) >= 3.0
+    if diffs:
+        goals["test_psnr_within_0.3"] = min(diffs) >= -0.3
+    if kind != "clear" and errors:
+        goals["airlight_median_0.05"] = statistics.median(errors) <= 0.05
+    if better:
+        goals["absrel_below_3dgs_everywhere"] = all(better)
+    if kind == "fog" and gaps:
+        goals["oracle_gap_median_below_8db"] = statistics.median(gaps) < 8.0
+    out["goals"] = goals
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cache", type=Path, default=REPO / "work" / "generalize",
+                        help="where the scenes and their workspaces are kept [work/generalize]")
+    parser.add_argument("--scenes", default=",".join(SCENES), help="comma-separated scene names [all]")
+    parser.add_argument("--models", default="3dgs,hybrid")
+    parser.add_argument("--full", action="store_true", help="320×240, 30 views, 3000 steps (the record)")
+    parser.add_argument("--steps", type=int, default=None, help="training steps [1000; --full: 3000]")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--train-args", default="", help="more train options for the models with a medium")
+    parser.add_argument("--reuse", default="", help="models whose finished runs are kept when up to date "
+                                                    "(e.g. 3dgs while changing only the medium)")
+    parser.add_argument("--out", type=Path, default=None, help="also append the JSON lines to this file")
+    args = parser.parse_args()
+    mode = "full" if args.full else "sweep"
+    steps = args.steps or MODES[mode][2]
+    names = [n for n in args.scenes.split(",") if n]
+    unknown = [n for n in names if n not in SCENES]
+    if unknown:
+        parser.error(f"unknown scene(s) {', '.join(unknown)}; choose from {', '.join(SCENES)}")
+    models = [m for m in args.models.split(",") if m]
+    extra, reuse = shlex.split(args.train_args), set(args.reuse.split(","))
+    lines: list[dict] = []
+    t0 = time.perf_counter()
+    for name in names:
+        kind = SCENES[name][0]
+        scene, work = make_scene(args.cache, name, mode)
+        rows = {m: train_and_score(scene, work, kind, m, steps, args.seed, extra if m not in ("3dgs", "nerf") else [],
+                                   m in reuse) for m in models}
+        line = scene_line(name, kind, rows)
+        lines.append(line)
+        _emit(line, args.out)
+    for kind in ("fog", "water", "clear"):
+        chosen = [l for l in lines if l["kind"] == kind]
+        if chosen:
+            _emit(summary(kind, chosen), args.out)
+    _emit({"bench": "generalize_run", "mode": mode, "steps": steps, "scenes": len(lines), "models": models,
+           "train_args": args.train_args, "wall_min": round((time.perf_counter() - t0) / 60, 1)}, args.out)
+
+
+def _emit(line: dict, out: Path | None) -> None:
+    text = json.dumps(line)
+    print(text, flush=True)
+    if out is not None:
+        with open(out, "a", encoding="utf-8") as fh:
+            fh.write(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
