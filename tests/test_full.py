@@ -198,7 +198,9 @@ def test_early_stopping_stops_when_validation_stalls(tracked_fog, tmp_path):
     run_dir = run(_cfg(work, model="hybrid", max_steps=60, patience=2, val_every=5, val_views=2,
                        learning_rates=frozen, densify=DensifyConfig(enabled=False),
                        model_options=HybridOptions(resolution=8, samples=16, init="default", lr=1e-12,
-                                                   lr_final=1e-12, scale_lr=1e-12, scale_lr_final=1e-12)))
+                                                   lr_final=1e-12, scale_lr=1e-12, scale_lr_final=1e-12,
+                                                   lights_lr=1e-12, lights_lr_final=1e-12, far_lr=1e-12,
+                                                   far_lr_final=1e-12)))
     manifest = json.loads((run_dir / "manifest.json").read_text())
     stop = manifest["result"]["early_stopping"]
     assert stop["stopped_at"] == 15 and stop["best_step"] == 5 and manifest["result"]["steps"] == 15

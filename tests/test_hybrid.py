@@ -99,10 +99,10 @@ def test_hybrid_writes_medium_record_metrics_and_checkpoint(foggy_scene, tmp_pat
     assert rows[-1]["test_psnr"] is not None
     ckpt = load_checkpoint(latest_checkpoint(run_dir / "ckpts"))
     assert ckpt["model_name"] == "hybrid"
-    assert set(ckpt["model"]["medium"]["params"]) == {"grid", "log_sigma_scale", "log_ambient", "log_sun", "sun_dir",
-                                                      "background_logit"}
+    assert set(ckpt["model"]["medium"]["params"]) == {"grid", "log_sigma_scale", "height_rate", "log_ambient",
+                                                      "log_sun", "sun_dir", "background_logit"}
     names = [g["name"] for g in ckpt["optimizer"]["param_groups"]]
-    assert "medium_grid" in names and "medium_lights" in names
+    assert {"medium_grid", "medium_scale", "medium_lights", "medium_far"} <= set(names)
 
 
 def test_medium_learns_and_is_not_a_constant(foggy_scene, tmp_path):
@@ -188,3 +188,44 @@ def test_medium_thins_out_in_clear_air_and_stays_in_fog(clear_scene, foggy_scene
     (clear_start, clear_end), (_, fog_end) = levels["clear"], levels["fog"]
     assert clear_end < 0.7 * clear_start, levels
     assert fog_end > 1.2 * clear_end, levels
+
+
+def test_colour_hold_slows_only_the_colours_and_only_at_first():
+    from pipelines.train.session import ExponentialDecay
+
+    params = {name: torch.nn.Parameter(torch.zeros(1)) for name in ("means", "sh_dc", "grid")}
+    groups = [{"name": "means", "params": [params["means"]], "lr": 1e-3, "lr_final": 1e-4},
+              {"name": "sh_dc", "params": [params["sh_dc"]], "lr": 2e-3, "hold_steps": 100, "hold_scale": 0.1},
+              {"name": "grid", "params": [params["grid"]], "lr": 5e-4, "lr_final": 5e-5}]
+    optimizer = torch.optim.Adam(groups, lr=0.0)
+    decay = ExponentialDecay(optimizer, max_steps=1000)
+    decay.set_step(0)
+    assert [g["lr"] for g in optimizer.param_groups] == pytest.approx([1e-3, 2e-4, 5e-4])
+    decay.set_step(99)
+    assert optimizer.param_groups[1]["lr"] == pytest.approx(2e-4)
+    decay.set_step(100)
+    assert optimizer.param_groups[1]["lr"] == pytest.approx(2e-3)
+    assert optimizer.param_groups[0]["lr"] == pytest.approx(1e-3 * 0.1 ** 0.1)
+
+
+def test_the_hybrid_model_holds_its_colours_when_asked():
+    from pipelines.model.gaussians import GaussianLearningRates
+    from pipelines.model.hybrid import HybridModel, HybridOptions
+    from pipelines.model.medium import MediumField, MediumInit
+
+    n = 4
+    raw = {"means": torch.zeros(n, 3), "sh_dc": torch.zeros(n, 3), "sh_rest": torch.zeros(n, 15, 3),
+           "opacity_logits": torch.zeros(n), "log_scales": torch.zeros(n, 3), "quats": torch.ones(n, 4)}
+    init = MediumInit((0.7, 0.7, 0.7), (0.1,) * 3)
+
+    def groups(options: HybridOptions) -> dict[str, dict]:
+        field = MediumField("fog", np.zeros(3), np.ones(3), 4, 1.0, init)
+        model = HybridModel(dict(raw), 1.0, GaussianLearningRates(), field, options, init)
+        return {g["name"]: g for g in model.param_groups()}
+
+    held = groups(HybridOptions(colour_hold=50))
+    assert {name for name, g in held.items() if g.get("hold_steps")} == {"sh_dc", "sh_rest"}
+    assert held["sh_dc"]["hold_steps"] == 50 and held["sh_dc"]["hold_scale"] == pytest.approx(0.1)
+    assert not any(g.get("hold_steps") for g in groups(HybridOptions()).values())
+    with pytest.raises(ValueError, match="colour-hold"):
+        HybridOptions(colour_hold=-1).check()

@@ -180,11 +180,14 @@ def test_water_keeps_direct_and_backscatter_extinction_apart():
 @pytest.mark.parametrize("evaluation", ["gaussian", "frustum"])
 @pytest.mark.parametrize("kind", ["fog", "water"])
 def test_medium_gradients_match_finite_differences(kind, evaluation):
-    """σ, ρ, S (grid channels), the global extinction scale and the lights (ambient, sun, far colour)."""
+    """σ, ρ, S (grid channels), the global extinction scale and height rate, and the lights (ambient, sun,
+    far colour)."""
     field = _field(kind, resolution=4, seed=11, sun=True)
+    with torch.no_grad():
+        field.params["height_rate"].fill_(0.3)  # a trend in height (its gradient is checked away from 0)
     cam = _camera(width=16, height=12, dtype=torch.float64)
     params, _ = _gaussians(n=8, dtype=torch.float64)
-    names = ["grid", "log_sigma_scale", "log_ambient", "log_sun", "sun_dir", "background_logit"]
+    names = ["grid", "log_sigma_scale", "height_rate", "log_ambient", "log_sun", "sun_dir", "background_logit"]
     weights = torch.rand(8, 6, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
 
     def loss(*tensors):
@@ -294,3 +297,46 @@ def test_airlight_is_the_extinction_weighted_albedo_times_ambient():
     n_dense = int(((axis.abs() <= 1) & (torch.arange(8) >= 2) & (torch.arange(8) < 6)).sum()) ** 2 * 2
     expected = ambient * (2 * 0.9 * n_dense + 0.5 * (n_in - n_dense)) / (2 * n_dense + (n_in - n_dense))
     torch.testing.assert_close(field.airlight(), expected.to(field.airlight().dtype), rtol=1e-6, atol=1e-7)
+
+
+def test_the_far_shell_covers_every_camera_ray_to_every_seed_point():
+    """The medium ends beyond every surface the seed saw: a scene whose ground reaches far past the scene
+    extent gets a far bound past the farthest seed point from every camera."""
+    from types import SimpleNamespace
+
+    from pipelines.model.gaussians import GaussianLearningRates
+    from pipelines.model.hybrid import HybridModel, HybridOptions, farthest_point
+
+    centers = np.array([[6.0, 0.0, 3.0], [-6.0, 0.0, 3.0], [0.0, -6.0, 3.0]])
+    views = [SimpleNamespace(center=c) for c in centers]
+    points = np.array([[0.0, 0.0, 0.0], [0.0, 80.0, 0.0]])  # the ground runs on to 80 units
+    reach = farthest_point(SimpleNamespace(views=views), points)
+    assert reach == pytest.approx(np.linalg.norm(points[1] - centers[2]))
+    params, _ = _gaussians(n=2)
+    raw = {"means": params.means, "sh_dc": torch.zeros(2, 3), "sh_rest": torch.zeros(2, 15, 3),
+           "opacity_logits": torch.zeros(2), "log_scales": params.scales.log(), "quats": params.quats}
+    model = HybridModel(raw, 6.6, GaussianLearningRates(), _field(dtype=torch.float32), HybridOptions(),
+                        MediumInit(AIRLIGHT, (SIGMA,) * 3), reach=reach)
+    distances = np.linalg.norm(points[None] - centers[:, None], axis=-1)
+    assert model.far > distances.max() and model.far >= 10 * 6.6  # never nearer than the default
+    near = HybridModel(dict(raw), 6.6, GaussianLearningRates(), _field(dtype=torch.float32), HybridOptions(),
+                       MediumInit(AIRLIGHT, (SIGMA,) * 3), reach=5.0)
+    assert near.far == pytest.approx(66.0)  # a compact scene keeps far_factor × extent
+
+
+def test_the_height_rate_thins_the_medium_upward_and_keeps_the_centre():
+    field = _field()
+    centre = field.box_center[None]
+    up, down = centre + torch.tensor([[0.0, 0.0, 1.5]], dtype=centre.dtype), centre - torch.tensor([[0.0, 0.0, 1.5]],
+                                                                                                  dtype=centre.dtype)
+    before = [field.query(p).sigma_direct for p in (centre, up, down)]
+    torch.testing.assert_close(before[1], before[0])  # k = 0: no trend
+    with torch.no_grad():
+        field.params["height_rate"].fill_(0.5)  # σ_unit = 1: a scale height of 2 world units
+    after = [field.query(p).sigma_direct for p in (centre, up, down)]
+    torch.testing.assert_close(after[0], before[0])
+    torch.testing.assert_close(after[1], before[0] * math.exp(-0.75))
+    torch.testing.assert_close(after[2], before[0] * math.exp(0.75))
+    with torch.no_grad():
+        field.params["height_rate"].fill_(100.0)
+    assert float(field.query(down).sigma_direct.max()) <= float(before[0].max()) * math.exp(8.0) * (1 + 1e-9)

@@ -23,9 +23,11 @@ from .test_train import BACKEND, CLI, REPO, _env
 # at 600 steps the fog's learned airlight is still 0.054 off (bar 0.05), the water already passes.
 STEPS = {"fog": 1000, "water": 600}
 DOWNSCALE = 2
+DARK_SKY_STEPS = 800
 
 
-def _train_both(scene: Path, work: Path, medium: str) -> dict[str, dict]:
+def _train_both(scene: Path, work: Path, medium: str, steps: int | None = None,
+                downscale: int = DOWNSCALE) -> dict[str, dict]:
     from pipelines.evaluate import score_run
     from pipelines.model.hybrid import HybridOptions
     from pipelines.train import TrainConfig, load_run, run, sh_degree_at
@@ -34,10 +36,11 @@ def _train_both(scene: Path, work: Path, medium: str) -> dict[str, dict]:
                  ["seed", str(work)]):
         subprocess.run([*CLI, "-q", *args], check=True, env=_env(), timeout=300)
     scores = {}
+    steps = steps or STEPS[medium]
     for model in ("3dgs", "hybrid"):
         medium_cfg = HybridOptions(kind=medium) if model == "hybrid" else None
-        run_dir = run(TrainConfig(work=work, model=model, max_steps=STEPS[medium], seed=0, backend=BACKEND, eval_every=0,
-                                  checkpoint_every=STEPS[medium], model_options=medium_cfg, downscale=DOWNSCALE))
+        run_dir = run(TrainConfig(work=work, model=model, max_steps=steps, seed=0, backend=BACKEND, eval_every=0,
+                                  checkpoint_every=steps, model_options=medium_cfg, downscale=downscale))
         trained, dataset, cfg, step = load_run(run_dir)
         degree = sh_degree_at(step, cfg.sh_degree_interval, cfg.max_sh_degree)
         scores[model] = score_run(trained, dataset, gt_dir=scene / "gt", sh_degree=degree, backend=BACKEND).metrics
@@ -87,3 +90,24 @@ def test_hybrid_water_separates_the_veil_from_the_surfaces(water_runs):
     assert hyb["gt_depth_absrel"] < ref["gt_depth_absrel"], summary
     assert hyb["airlight_err_max"] <= 0.05, summary  # the veiling light
     assert hyb["psnr"] >= ref["psnr"] - 0.5, summary
+
+
+@pytest.fixture(scope="module")
+def dark_sky_runs(tmp_path_factory) -> dict[str, dict]:
+    """A scene of none of the samples' settings (issue 21): denser, height-dependent fog with a sky of no
+    radiance of its own, the ground reaching twice as far as the objects, 12 views of 96×72."""
+    from pipelines.synthesize import SynthConfig, run as synth
+
+    root = tmp_path_factory.mktemp("darksky")
+    scene = synth(SynthConfig(out=root / "scene", preset="fog", views=12, size=(96, 72), density=0.15,
+                              height_scale=2.5, sun_scatter=2.0, hg_g=0.7, sky=(0.0, 0.0, 0.0), ground_half=14.0,
+                              gt="test", seed=5))
+    return _train_both(scene, root / "work", "fog", steps=DARK_SKY_STEPS, downscale=1)
+
+
+@pytest.mark.slow
+def test_hybrid_takes_a_dense_fog_under_a_dark_sky_off_the_surfaces(dark_sky_runs):
+    ref, hyb = dark_sky_runs["3dgs"], dark_sky_runs["hybrid"]
+    summary = _summary(dark_sky_runs)
+    assert hyb["gt_clean_psnr_surfaces"] >= ref["gt_clean_psnr_surfaces"] + 3.0, summary
+    assert hyb["psnr"] >= ref["psnr"] - 0.3, summary

@@ -184,8 +184,8 @@ class _DepthCache:
 class FullModel(HybridModel):
     name = "full"
 
-    def __init__(self, params, extent, lrs, medium, config: FullOptions, init, seed: int = 0):
-        super().__init__(params, extent, lrs, medium, config, init)
+    def __init__(self, params, extent, lrs, medium, config: FullOptions, init, seed: int = 0, reach: float = 0.0):
+        super().__init__(params, extent, lrs, medium, config, init, reach=reach)
         self.consistency = config
         self.generator = torch.Generator().manual_seed(int(seed) + 2)  # the terms' own draws, not the loop's
         self._slot_base: int | None = None  # steps of several views: one draw of ``generator`` per step

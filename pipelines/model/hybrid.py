@@ -8,6 +8,9 @@ Per view (SPEC §1), with τ_i, S_i = (1 − τ_B,i) A_i from `medium_view` and 
 bg is the medium's colour of what lies beyond the far bound (the sky): the clean image of a ray that
 hits nothing is that radiance seen without the medium, as `synth` writes gt/clean (its ``sky``). In
 water the far colour is unobservable (τ_B(far) ≈ 0) and stays where it started, at the veiling light.
+(Black where the medium hides the far colour, τ(far) < 1-5 %, was measured on issue 21's sweep and
+dropped: −2.4 dB on the surfaces of a homogeneous fog and −0.2 to −2.3 dB under water, where the
+Gaussians' coverage of the surfaces is not quite 1 and the far colour fills the rest.)
 
 One rasterizer call composites the per-Gaussian channels: in training [c'_i, mean τ_i] (4 channels,
 the loss needs only C), with ``components=True`` [τ_i c_i, S_i, c_i, τ_i] (12 channels). A_∞ is added
@@ -36,9 +39,12 @@ from . import gaussians as G
 from .base import ModelOptions, ModelSpec, Render, option
 from .gaussians import scene_extent
 from .medium import MediumField, MediumInit
-from .medium_init import initial_medium
+from .medium_init import initial_medium, up_direction
 from .medium_view import EVALUATIONS
 from .splat import GaussianSplatModel
+
+
+FAR_MARGIN = 1.5  # the far bound is at least this many times the farthest seed point's distance
 
 
 @dataclass(frozen=True)
@@ -62,9 +68,25 @@ class HybridOptions(ModelOptions):
     lr_final: float = 5e-5  # the rate decays exponentially to this over the run (--medium-lr sets lr / 10)
     scale_lr: float = 1e-2  # the global extinction log-scale (the level of the whole medium) ...
     scale_lr_final: float = 1e-3  # ... decayed to this
+    # the global lights: few numbers, which move fast (issue 21's sweep: at the grid's rate an airlight that
+    # starts wrong, as haze-lines' does in light haze, stays wrong and the Gaussians take the haze)
+    lights_lr: float = option(1e-2, "--medium-lights-lr", "Learning rate of the medium's global lights (ambient "
+                              "and sun), decayed 10× over the run.")
+    lights_lr_final: float = 1e-3  # ... decayed to this (--medium-lights-lr sets lights_lr / 10)
+    far_lr: float = option(1e-2, "--medium-far-lr", "Learning rate of the colour beyond the far bound (the sky), "
+                           "decayed 10× over the run.")
+    far_lr_final: float = 1e-3  # ... decayed to this (--medium-far-lr sets far_lr / 10)
+    height_trend: bool = option(False, "--medium-height-trend", "Learn a global exponential trend of the extinction "
+                                "with height (off by default: on issue 21's sweep it cost up to 4.7 dB).",
+                                sets=True)
+    far_hold: int = option(0, "--medium-far-hold", "Steps at the start during which the far colour learns at a "
+                           "twentieth of its rate, so that the sky's light informs the medium first.")
+    colour_hold: int = option(0, "--colour-hold", "Steps at the start during which the Gaussians' colours learn "
+                              "at a tenth of their rate, so that the medium takes the haze first.")
     tv_weight: float = option(1e-3, "--medium-tv", "Weight of the medium's total-variation prior.")
-    init: str = option("hazelines", "--medium-init", "Start the airlight and extinction from single-image "
-                       "haze-lines, or from defaults.", choices=("hazelines", "default"))
+    init: str = option("tracks", "--medium-init", "Start the airlight and extinction from the SfM tracks' "
+                       "colours over distance (fog), single-image haze-lines, or defaults.",
+                       choices=("tracks", "hazelines", "default"))
     init_views: int = 8  # views the haze-lines initialisation looks at
     precision: str = option("auto", "--medium-precision", "bf16 autocast for the medium branch: on CUDA (auto), "
                             "everywhere (bf16) or never.", choices=("auto", "bf16", "fp32"))
@@ -76,21 +98,26 @@ class HybridOptions(ModelOptions):
             raise ValueError(f"--medium-eval must be one of {', '.join(EVALUATIONS)}, got {self.evaluation!r}")
         if self.precision not in ("auto", "bf16", "fp32"):
             raise ValueError(f"--medium-precision must be auto, bf16 or fp32, got {self.precision!r}")
-        if self.init not in ("hazelines", "default"):
-            raise ValueError(f"--medium-init must be hazelines or default, got {self.init!r}")
+        if self.init not in ("tracks", "hazelines", "default"):
+            raise ValueError(f"--medium-init must be tracks, hazelines or default, got {self.init!r}")
         for name in ("resolution", "samples", "max_rays", "init_views"):
             if getattr(self, name) < 2:
                 raise ValueError(f"medium {name} must be at least 2, got {getattr(self, name)}")
-        for name in ("cell_px", "far_factor", "lr", "lr_final", "scale_lr", "scale_lr_final"):
+        for name in ("cell_px", "far_factor", "lr", "lr_final", "scale_lr", "scale_lr_final", "lights_lr",
+                     "lights_lr_final", "far_lr", "far_lr_final"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"medium {name} must be positive, got {getattr(self, name)}")
+        for name, flag in (("colour_hold", "--colour-hold"), ("far_hold", "--medium-far-hold")):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{flag} must be ≥ 0, got {getattr(self, name)}")
         if self.tv_weight < 0:
             raise ValueError(f"medium tv_weight must be ≥ 0, got {self.tv_weight}")
 
     def updated(self, values):
         values = dict(values)
-        if "lr" in values and "lr_final" not in values:  # --medium-lr: the decay stays 10× over the run
-            values["lr_final"] = values["lr"] / 10
+        for rate in ("lr", "lights_lr", "far_lr"):  # --medium-lr, --medium-*-lr: the decay stays 10× over the run
+            if rate in values and f"{rate}_final" not in values:
+                values[f"{rate}_final"] = values[rate] / 10
         return replace(self, **values)
 
     def for_checkpoint(self) -> "HybridOptions":
@@ -101,12 +128,14 @@ class HybridModel(GaussianSplatModel):
     name = "hybrid"
 
     def __init__(self, params: dict[str, Tensor], extent: float, lrs, medium: MediumField, config: HybridOptions,
-                 init: MediumInit):
+                 init: MediumInit, reach: float = 0.0):
         super().__init__(params, extent, lrs, background=(0.0, 0.0, 0.0), learn_background=False)
         self.medium = medium
         self.config = config
         self.init = init
-        self.far = config.far_factor * extent
+        # the medium ends beyond every surface the seed saw (``reach``: the farthest seed point from any
+        # camera), so that no surface lies behind the far bound and every camera ray crosses all of it
+        self.far = max(config.far_factor * extent, FAR_MARGIN * reach)
 
     def to(self, device: torch.device | str) -> "HybridModel":
         super().to(device)
@@ -178,13 +207,20 @@ class HybridModel(GaussianSplatModel):
     def param_groups(self) -> list[dict[str, Any]]:
         groups = super().param_groups()
         cfg = self.config
+        if cfg.colour_hold:
+            for group in groups:
+                if group["name"] in ("sh_dc", "sh_rest"):
+                    group.update(hold_steps=cfg.colour_hold, hold_scale=0.1)
         p = self.medium.params
         groups.append({"name": "medium_grid", "params": [p["grid"]], "lr": cfg.lr, "lr_final": cfg.lr_final})
-        groups.append({"name": "medium_scale", "params": [p["log_sigma_scale"]], "lr": cfg.scale_lr,
+        scale = [p["log_sigma_scale"]] + ([p["height_rate"]] if cfg.height_trend else [])
+        groups.append({"name": "medium_scale", "params": scale, "lr": cfg.scale_lr,
                        "lr_final": cfg.scale_lr_final})
-        groups.append({"name": "medium_lights", "params": [p["log_ambient"], p["log_sun"], p["sun_dir"],
-                                                           p["background_logit"]],
-                       "lr": cfg.lr, "lr_final": cfg.lr_final})
+        groups.append({"name": "medium_lights", "params": [p["log_ambient"], p["log_sun"], p["sun_dir"]],
+                       "lr": cfg.lights_lr, "lr_final": cfg.lights_lr_final})
+        # the far colour is seen only by rays that hit nothing: it cannot take haze off the surfaces
+        groups.append({"name": "medium_far", "params": [p["background_logit"]], "lr": cfg.far_lr,
+                       "lr_final": cfg.far_lr_final, "hold_steps": cfg.far_hold, "hold_scale": 0.05})
         return groups
 
     def state_dict(self) -> dict[str, Any]:
@@ -216,6 +252,10 @@ class HybridModel(GaussianSplatModel):
             "mean_sigma_direct": vec(sigma_d), "mean_sigma_back": vec(sigma_b),
             "scene_box": {"center": vec(m.box_center), "half_size": vec(m.box_half),
                           "contraction": "inf-norm, outside the box maps to [-2, 2]^3"},
+            "height_rate": float(m.params["height_rate"]) * m.sigma_unit,
+            "height_rate_definition": "k in sigma * exp(-k h), h the height above the scene box centre along up, "
+                                      "per world unit (the scale height is 1 / k)",
+            "up": vec(m.up),
             "far": self.far, "grid_resolution": m.resolution,
             "init": {"airlight": list(self.init.airlight), "sigma": list(self.init.sigma),
                      "sigma_back": list(self.init.sigma_back) if self.init.sigma_back else None,
@@ -270,6 +310,15 @@ def scene_box(dataset, points: np.ndarray, pad: float = 0.1) -> tuple[np.ndarray
     return center, half
 
 
+def farthest_point(dataset, points: np.ndarray) -> float:
+    """The largest distance from any camera centre to any of ``points`` (0 without points)."""
+    pts = np.asarray(points, np.float64)
+    if not len(pts):
+        return 0.0
+    centers = np.array([v.center for v in dataset.views], np.float64)
+    return float(max(np.linalg.norm(pts - c, axis=1).max() for c in centers))
+
+
 def build_hybrid(init: GaussianPly, dataset, cfg, model_class: type = HybridModel, **extra) -> HybridModel:
     """The hybrid model (or a subclass, given its extra constructor arguments) from the seed Gaussians."""
     mcfg: HybridOptions = cfg.model_options
@@ -277,8 +326,10 @@ def build_hybrid(init: GaussianPly, dataset, cfg, model_class: type = HybridMode
     extent = scene_extent(dataset)
     center, half = scene_box(dataset, init.means)
     start = initial_medium(dataset, mcfg)
-    field = MediumField(mcfg.kind, center, half, mcfg.resolution, sigma_unit=1.0 / extent, init=start)
-    return model_class(params, extent, cfg.learning_rates, field, mcfg, start, **extra)
+    field = MediumField(mcfg.kind, center, half, mcfg.resolution, sigma_unit=1.0 / extent, init=start,
+                        up=up_direction(dataset))
+    return model_class(params, extent, cfg.learning_rates, field, mcfg, start,
+                       reach=farthest_point(dataset, init.means), **extra)
 
 
 SPEC = ModelSpec(name="hybrid", summary="ScatterSplatting: Gaussians for surfaces plus the volumetric medium",

@@ -15,6 +15,12 @@ the medium neither stalls near zero nor jumps when dense. s is one global log-sc
 channel: it moves the level of the whole medium (its own, faster learning rate: one number per channel
 cannot carry scene detail), while the grid, at the slow rate of SPEC §5, shapes it.
 
+A second global number, the height rate k, multiplies every extinction by e^{−k h}, h the height above the
+box centre along the cameras' up axis (per scene extent): fog thins with height (an exponential
+atmosphere), so rays to the sky cross less of it than rays along the ground, and the grid, whose far
+field is coarse and learns slowly, cannot make that difference in time on its own. k starts at 0 (no
+trend) and learns with the log-scales; water finds its own (usually near 0).
+
 Global lighting: ambient radiance L_amb = exp(a), a directional light of radiance E = exp(e) from the unit
 direction ω_l, and the colour of what lies beyond the far bound, bg = sigmoid(b). In-scattered radiance
 toward the camera (ω_o = −d):
@@ -168,11 +174,14 @@ class MediumInit:
     background: tuple[float, float, float] = (0.5, 0.5, 0.5)
 
 
+HEIGHT_LOG_MAX = 8.0  # |k h| at most this: the height trend scales σ by at most e^8 either way
+
+
 class MediumField:
     """Raw grid plus global lights; tensors live in ``params`` (a ParameterDict the optimiser sees)."""
 
     def __init__(self, kind: str, box_center, box_half, resolution: int, sigma_unit: float, init: MediumInit,
-                 dtype: torch.dtype = torch.float32):
+                 dtype: torch.dtype = torch.float32, up=(0.0, 0.0, 1.0)):
         if kind not in MEDIA:
             raise ValueError(f"medium must be one of {MEDIA}, got {kind!r}")
         if resolution < 2:
@@ -182,6 +191,8 @@ class MediumField:
         self.sigma_unit = float(sigma_unit)
         self.box_center = torch.as_tensor(np.asarray(box_center, np.float64), dtype=dtype)
         self.box_half = torch.as_tensor(np.asarray(box_half, np.float64), dtype=dtype)
+        up = np.asarray(up, np.float64)
+        self.up = torch.as_tensor(up / max(np.linalg.norm(up), 1e-12), dtype=dtype)  # unit, world frame
         n_sigma = 6 if kind == "water" else 3
         self.channels = n_sigma + 3 + 3 + 4  # σ's, albedo, SGGX log-scales, SGGX quaternion
         r = self.resolution
@@ -202,6 +213,9 @@ class MediumField:
             "grid": torch.nn.Parameter(grid.to(dtype).contiguous()),  # [R, R, R, C], axes x, y, z of the box
             # one log-scale per extinction channel over the whole field (fog: σ_t; water: σ_D then σ_B)
             "log_sigma_scale": torch.nn.Parameter(torch.zeros(n_sigma, dtype=dtype)),
+            # the extinction's height rate k: σ ∝ e^{−k h} with h the height above the box centre along ``up``
+            # (in units of σ_unit, i.e. per scene extent); 0 is a medium with no global trend in height
+            "height_rate": torch.nn.Parameter(torch.zeros(1, dtype=dtype)),
             "log_ambient": torch.nn.Parameter(torch.as_tensor(np.log(ambient), dtype=dtype)),
             "log_sun": torch.nn.Parameter(torch.as_tensor(np.log(np.maximum(ambient * init.sun_fraction, 1e-30)),
                                                          dtype=dtype)),
@@ -216,11 +230,12 @@ class MediumField:
             self.params[k] = torch.nn.Parameter(value.to(device=device, dtype=dtype or value.dtype))
         self.box_center = self.box_center.to(device=device, dtype=dtype or self.box_center.dtype)
         self.box_half = self.box_half.to(device=device, dtype=dtype or self.box_half.dtype)
+        self.up = self.up.to(device=device, dtype=dtype or self.up.dtype)
         return self
 
     def state_dict(self) -> dict:
         return {"params": {k: v.detach().clone() for k, v in self.params.items()},
-                "box_center": self.box_center.clone(), "box_half": self.box_half.clone(),
+                "box_center": self.box_center.clone(), "box_half": self.box_half.clone(), "up": self.up.clone(),
                 "sigma_unit": self.sigma_unit, "kind": self.kind, "resolution": self.resolution}
 
     def load_state_dict(self, state: dict) -> None:
@@ -232,6 +247,8 @@ class MediumField:
             self.params[k] = torch.nn.Parameter(v.to(device).clone().contiguous())
         self.box_center = state["box_center"].to(device)
         self.box_half = state["box_half"].to(device)
+        if "up" in state:  # fields saved before the height rate keep the one they were built with (k = 0)
+            self.up = state["up"].to(device)
         self.sigma_unit = float(state["sigma_unit"])
 
     # ---- global lights ----
@@ -260,14 +277,22 @@ class MediumField:
     def query(self, points: Tensor) -> MediumPoint:  # [P, 3]
         """Trilinear lookup of the raw grid at world points, decoded (see the module docstring)."""
         grid = self.params["grid"]
-        return self.decode(trilinear(grid, self.grid_coords(points.to(grid.dtype))))
+        points = points.to(grid.dtype)
+        return self.decode(trilinear(grid, self.grid_coords(points)), self.height_term(points))
 
-    def decode(self, raw: Tensor) -> MediumPoint:  # [P, C] raw -> decoded
+    def height_term(self, points: Tensor) -> Tensor:  # [P, 3] world -> [P, 1] log-factor −k h
+        """−k h, h the height of the points above the box centre along ``up`` in units of 1/σ_unit (scene
+        extents). Clamped to [−HEIGHT_LOG_MAX, HEIGHT_LOG_MAX]: rays far below the centre (into the
+        ground, where surfaces end them anyway) or far above it cannot overflow the extinction."""
+        height = ((points - self.box_center) @ self.up)[:, None] * self.sigma_unit
+        return (-self.params["height_rate"] * height).clamp(-HEIGHT_LOG_MAX, HEIGHT_LOG_MAX)
+
+    def decode(self, raw: Tensor, height_term: Tensor | float = 0.0) -> MediumPoint:  # [P, C] raw -> decoded
         scale = self.params["log_sigma_scale"]
-        sigma_direct = self.sigma_unit * torch.exp(raw[:, 0:3] + scale[0:3])
+        sigma_direct = self.sigma_unit * torch.exp(raw[:, 0:3] + scale[0:3] + height_term)
         off = 3
         if self.kind == "water":
-            sigma_back = self.sigma_unit * torch.exp(raw[:, 3:6] + scale[3:6])
+            sigma_back = self.sigma_unit * torch.exp(raw[:, 3:6] + scale[3:6] + height_term)
             off = 6
         else:
             sigma_back = sigma_direct
@@ -310,20 +335,24 @@ class MediumField:
         return RayIntegrals(trans_direct=trans_d, trans_back=trans_b, scatter=scatter)
 
     # ---- what the model reports ----
-    def inner_nodes(self) -> Tensor:  # [M, C] raw values of the nodes inside the scene box
+    def inner_nodes(self) -> MediumPoint:  # the field decoded at the grid nodes inside the scene box
         r = self.resolution
-        axis = torch.linspace(-2, 2, r, device=self.params["grid"].device)
+        grid = self.params["grid"]
+        axis = torch.linspace(-2, 2, r, device=grid.device, dtype=grid.dtype)
         inside = (axis.abs() <= 1 + 1e-6).nonzero().flatten()
-        sub = self.params["grid"][inside][:, inside][:, :, inside]
-        return sub.reshape(-1, self.channels)
+        sub = grid[inside][:, inside][:, :, inside]
+        a = axis[inside]
+        box = torch.stack(torch.meshgrid(a, a, a, indexing="ij"), dim=-1).reshape(-1, 3)  # in [-1, 1]³
+        points = self.box_center + box * self.box_half
+        return self.decode(sub.reshape(-1, self.channels), self.height_term(points))
 
     def airlight(self) -> Tensor:  # [3]
         """Â_c = L_amb,c · Σ σ_B,c ρ_c / Σ σ_B,c over the nodes inside the box (module docstring)."""
-        point = self.decode(self.inner_nodes())
+        point = self.inner_nodes()
         weights = point.sigma_back
         return self.ambient * (weights * point.albedo).sum(0) / weights.sum(0).clamp_min(1e-20)
 
     def mean_sigma(self) -> tuple[Tensor, Tensor]:  # ([3], [3]) mean σ_D and σ_B inside the box
-        point = self.decode(self.inner_nodes())
+        point = self.inner_nodes()
         return point.sigma_direct.mean(0), point.sigma_back.mean(0)
 

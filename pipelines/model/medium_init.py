@@ -1,21 +1,36 @@
-"""Starting values of the medium from the photos: single-image haze-lines plus the SfM points' depths.
+"""Starting values of the medium from the photos: the SfM tracks' colours over distance, or single-image
+haze-lines plus the SfM points' depths.
 
-For ``init_views`` training views spread evenly over the split (shrunk to at most 320 pixels wide):
+``init="tracks"`` (the default; fog): the airlight and extinction come from the SfM tracks, fitted over all
+the training views at once (`fit_from_tracks`). A surface point seen from several distances changes colour
+only through the medium, I = A + (J − A) e^{−σ d}, so one homogeneous (σ, A) per channel and one clean
+colour J per track are fitted to every observation by least squares. This needs no single-image prior,
+so it holds in light haze and clear air, where haze-lines' airlight vote has little to go on (issue 21's
+sweep: 0.36 against a true 0.72-0.80 in the lightest fog). Where the fitted medium removes too little of
+the tracks' colour change to be there at all, σ starts near zero; where it is too thin to say what its
+airlight is, A comes from haze-lines. Water, whose two extinctions this fit does not separate, and
+scenes with fewer than MIN_FIT_TRACKS multi-view tracks start as with ``init="hazelines"``.
+
+``init="hazelines"``: for ``init_views`` training views spread evenly over the split (shrunk to at most
+320 pixels wide):
 
 - airlight A_v by haze-lines Hough voting (Berman et al., ICCP 2017), for water the veiling light of the
   open-water region (TPAMI 2020); the start value is the per-channel median over the views;
 - transmission t_v(p) by haze-lines (CVPR 2016; the per-channel underwater variant, TPAMI 2020, for
   water) with A fixed to that median, read at the pixels where the SfM tracks see their 3-D points;
   with d the distance from the camera to the point, each observation gives σ = −ln t / d, and the start
-  extinction is the per-channel median (for water both σ_D and σ_B start there);
-- the directional light starts overhead (opposite to the cameras' mean image-down axis) at a tenth of
-  the ambient radiance, the microflakes isotropic, the albedo 0.5, the far colour at the airlight.
+  extinction is the per-channel median (for water both σ_D and σ_B start there).
+
+Either way the directional light starts overhead (opposite to the cameras' mean image-down axis) at a
+tenth of the ambient radiance, the microflakes isotropic, the albedo 0.5, the far colour at the airlight.
 
 With ``init="default"`` A starts at the per-channel median of the brightest 1 % of pixels and σ at 0.1
 per scene extent; without SfM tracks σ starts there too (A still from haze-lines).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -25,6 +40,7 @@ from .medium import MediumInit
 
 MAX_INIT_WIDTH = 320
 _T_RANGE = (0.02, 0.995)  # transmissions outside this say little about σ
+MIN_FIT_TRACKS = 20  # fewer multi-view tracks than this: the track fit is not trusted
 
 
 def _views_for_init(train_idx: list[int], count: int) -> list[int]:
@@ -44,7 +60,7 @@ def _shrunk(image: np.ndarray) -> tuple[np.ndarray, float]:
     return cv2.resize(image, (MAX_INIT_WIDTH, max(1, round(h * s))), interpolation=cv2.INTER_AREA), s
 
 
-def _up_direction(dataset) -> np.ndarray:
+def up_direction(dataset) -> np.ndarray:
     down = np.mean([np.asarray(v.cam_from_world)[1, :3] for v in dataset.views], axis=0)
     n = np.linalg.norm(down)
     return -down / n if n > 1e-9 else np.array([0.0, 0.0, 1.0])
@@ -59,6 +75,161 @@ def _default_airlight(images: list[np.ndarray]) -> np.ndarray:
     return np.median(np.array(values), axis=0)
 
 
+@dataclass(frozen=True)
+class TrackFit:
+    sigma: np.ndarray  # [3] extinction per world unit
+    airlight: np.ndarray  # [3]
+    residual: np.ndarray  # [3] RMS residual at the fit
+    residual_clear: np.ndarray  # [3] RMS residual with no medium (each track one colour)
+    observations: int
+    tracks: int
+
+
+# σ·d below this over the median observation: the medium is too thin to say what its airlight is
+_THIN = 0.02
+# the medium must remove at least this fraction of the squared colour change of the tracks (clear air on
+# the sweep: 1-2 %; the lightest fog, extinction 0.03: 27 %)
+_CLEAR_GAIN = 0.1
+
+
+def _fit_once(distance: np.ndarray, colour: np.ndarray, track: np.ndarray, sigmas: np.ndarray):
+    """One least-squares pass: (σ [3], A [3], residual sum [3], clear residual sum [3], per-observation
+    residuals [N, 3]) over the observations given (every track seen at least twice)."""
+    _, track = np.unique(track, return_inverse=True)
+    n_tracks = int(track.max()) + 1
+    n_k = np.bincount(track, minlength=n_tracks).astype(np.float64)
+
+    def per_track(values: np.ndarray) -> np.ndarray:
+        return np.bincount(track, weights=values, minlength=n_tracks)
+
+    sigma_out, air_out, res_out, clear_out = (np.zeros(3) for _ in range(4))
+    residuals = np.zeros_like(colour, dtype=np.float64)
+    for c in range(3):
+        i = colour[:, c].astype(np.float64)
+        s_i, s_ii = per_track(i), per_track(i * i)
+        clear = float(np.sum(s_ii - s_i ** 2 / n_k))
+
+        def residual(sigma: float) -> tuple[float, float] | None:
+            t = np.exp(-sigma * distance)
+            s_t, s_tt, s_ti = per_track(t), per_track(t * t), per_track(t * i)
+            den = float(np.sum(n_k - s_t ** 2 / s_tt))
+            if den <= 1e-12:
+                return None
+            a = float(np.sum(s_i - s_t * s_ti / s_tt)) / den
+            # R(A) = Σ_k [Σ y² − (Σ t y)² / Σ t²], y = I − A
+            r = float(np.sum(s_ii - 2 * a * s_i + a * a * n_k - (s_ti - a * s_t) ** 2 / s_tt))
+            return (r, a) if 0.0 <= a <= 1.5 else None
+
+        best = (clear, 0.0, float(np.median(i)))
+        for j, sigma in enumerate(sigmas):
+            got = residual(float(sigma)) if sigma > 0 else None
+            if got is not None and got[0] < best[0]:
+                best, where = (got[0], float(sigma), got[1]), j
+        if best[1] > 0:  # refine between the neighbours of the best candidate
+            lo, hi = sigmas[max(where - 1, 0)], sigmas[min(where + 1, len(sigmas) - 1)]
+            for sigma in np.geomspace(max(lo, best[1] / 2), hi, 17):
+                got = residual(float(sigma))
+                if got is not None and got[0] < best[0]:
+                    best = (got[0], float(sigma), got[1])
+        res_out[c], sigma_out[c], air_out[c] = best
+        clear_out[c] = clear
+        t = np.exp(-sigma_out[c] * distance)
+        y = i - air_out[c]
+        b = per_track(t * y) / np.maximum(per_track(t * t), 1e-30)  # J_k − A
+        residuals[:, c] = y - b[track] * t
+    return sigma_out, air_out, res_out, clear_out, residuals
+
+
+def fit_from_tracks(distance: np.ndarray, colour: np.ndarray, track: np.ndarray, sigmas: np.ndarray,
+                    rounds: int = 2, cut: float = 3.0) -> TrackFit:
+    """Least-squares homogeneous medium from multi-view observations of surface points.
+
+    ``distance`` [N] camera-to-point distances, ``colour`` [N, 3] observed radiance, ``track`` [N] the
+    point each observation is of. Per channel and candidate σ (``sigmas``, increasing, starting at 0),
+    I_n = A + (J_k − A) t_n with t_n = e^{−σ d_n}: for fixed σ the residual is quadratic in A once each
+    J_k is eliminated (J_k − A = Σ t y / Σ t², y = I − A), so A has a closed form and the σ of least
+    residual wins. Observations whose residual exceeds ``cut`` robust standard deviations (an occluded
+    or mis-localised point, a shadow edge) are dropped and the fit repeated, ``rounds`` times; tracks
+    left with one observation say nothing and are dropped with them.
+    """
+    keep = np.ones(len(distance), bool)
+    fit = None
+    for round_ in range(rounds + 1):
+        counts = np.bincount(track[keep], minlength=int(track.max()) + 1 if len(track) else 0)
+        keep &= counts[track] >= 2 if len(track) else keep
+        if not keep.any():
+            break
+        fit = _fit_once(distance[keep], colour[keep], track[keep], sigmas)
+        if round_ == rounds:
+            break
+        worst = np.abs(fit[4]).max(1)
+        scale = 1.4826 * np.median(worst) + 1e-6
+        kept = np.flatnonzero(keep)
+        keep[kept[worst > cut * scale]] = False
+    if fit is None:
+        return TrackFit(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), 0, 0)
+    n = int(keep.sum())
+    sigma, airlight, res, clear, _ = fit
+    return TrackFit(sigma, airlight, np.sqrt(np.maximum(res, 0) / n), np.sqrt(np.maximum(clear, 0) / n), n,
+                    len(np.unique(track[keep])))
+
+
+_FOOTPRINT_PX = 1.0  # half-width, in pixels, of the window the farthest observation of a point averages
+
+
+def _box_means(integral: np.ndarray, x: np.ndarray, y: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Mean image colour over the squares [x ± r] × [y ± r] (continuous pixel coordinates, clipped to the
+    image), from the summed-area table ``integral`` [h+1, w+1, 3]; bilinear lookups of the table are exact
+    for the piecewise-constant image, so fractional windows are averaged exactly."""
+    h, w = integral.shape[0] - 1, integral.shape[1] - 1
+    x0, x1 = np.clip(x - r, 0, w), np.clip(x + r, 0, w)
+    y0, y1 = np.clip(y - r, 0, h), np.clip(y + r, 0, h)
+
+    def table(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        i, j = np.minimum(np.floor(v).astype(int), h - 1), np.minimum(np.floor(u).astype(int), w - 1)
+        fv, fu = (v - i)[:, None], (u - j)[:, None]
+        return (integral[i, j] * (1 - fu) * (1 - fv) + integral[i, j + 1] * fu * (1 - fv)
+                + integral[i + 1, j] * (1 - fu) * fv + integral[i + 1, j + 1] * fu * fv)
+
+    total = table(x1, y1) - table(x0, y1) - table(x1, y0) + table(x0, y0)
+    area = np.maximum((x1 - x0) * (y1 - y0), 1e-9)[:, None]
+    return total / area
+
+
+def _track_observations(dataset, views: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(distance [N], colour [N, 3], track index [N]) of every SfM observation in ``views``.
+
+    A surface's colour in a photo is its texture averaged over the pixel's footprint, which grows with
+    the distance: read at single pixels, far views of a point look like its surroundings' mean colour,
+    which a fit takes for haze. So every observation of one point averages the same patch of surface:
+    a square window whose half-width is _FOOTPRINT_PX pixels in the point's farthest view and
+    proportionally more (d_max / d) in nearer ones.
+    """
+    wanted = set(views)
+    rows = []  # (track, view, x, y, distance, world size of a pixel)
+    for k, tr in enumerate(dataset.tracks):
+        for v, q in zip(tr.view_indices, tr.pixels):
+            if int(v) in wanted:
+                view = dataset.views[int(v)]
+                d = float(np.linalg.norm(tr.xyz - view.center))
+                rows.append((k, int(v), float(q[0]), float(q[1]), d, d / float(view.K[0, 0])))
+    if not rows:
+        return np.zeros(0), np.zeros((0, 3)), np.zeros(0, int)
+    table = np.array(rows)
+    track, view = table[:, 0].astype(int), table[:, 1].astype(int)
+    footprint = np.zeros(int(track.max()) + 1)
+    np.maximum.at(footprint, track, table[:, 5])
+    radius = _FOOTPRINT_PX * footprint[track] / table[:, 5]  # pixels, ≥ _FOOTPRINT_PX
+    colour = np.zeros((len(table), 3))
+    for v in np.unique(view):
+        sel = view == v
+        image = np.asarray(dataset.images[v], np.float64)
+        integral = np.zeros((image.shape[0] + 1, image.shape[1] + 1, 3))
+        integral[1:, 1:] = image.cumsum(0).cumsum(1)
+        colour[sel] = _box_means(integral, table[sel, 2], table[sel, 3], radius[sel])
+    return table[:, 4], colour, track
+
+
 def initial_medium(dataset, cfg) -> MediumInit:
     """The starting airlight and extinction for ``cfg`` (the hybrid options) on ``dataset``."""
     extent = scene_extent(dataset)
@@ -66,7 +237,7 @@ def initial_medium(dataset, cfg) -> MediumInit:
     # a dataset loaded without its photos (rendering a trained run) starts from the defaults
     picks = _views_for_init(train_idx, cfg.init_views) if dataset.images else []
     shrunk = {i: _shrunk(np.asarray(dataset.images[i], np.float32)) for i in picks}
-    up = tuple(float(x) for x in _up_direction(dataset))
+    up = tuple(float(x) for x in up_direction(dataset))
     default_sigma = 0.1 / extent
     if cfg.init == "default" or not picks:
         airlight = _default_airlight([im for im, _ in shrunk.values()]) if picks else np.full(3, 0.5)
@@ -103,8 +274,22 @@ def initial_medium(dataset, cfg) -> MediumInit:
         sigma = np.median(np.concatenate(samples), axis=0)
     else:
         sigma = np.full(3, default_sigma)
+    source = "haze-lines"
+    if cfg.init == "tracks" and cfg.kind == "fog":
+        dist, colour, track = _track_observations(dataset, train_idx)
+        if len(dist):
+            # candidate σ: 0 and 80 log-spaced values from 10⁻³ to 10 per scene extent
+            fit = fit_from_tracks(dist, colour, track, np.concatenate([[0.0], np.geomspace(1e-3, 10.0, 80) / extent]))
+            if fit.tracks >= MIN_FIT_TRACKS:
+                # a medium that explains under _CLEAR_GAIN of the colour change with distance is not there
+                # (texture aliasing or view-dependent shading left over): the medium starts nearly clear
+                there = fit.residual ** 2 < (1 - _CLEAR_GAIN) * fit.residual_clear ** 2
+                sigma = np.where(there & (fit.sigma > 0), fit.sigma, 1e-3 / extent)
+                thick = there & (fit.sigma * np.median(dist) >= _THIN)
+                airlight = np.where(thick, np.clip(fit.airlight, 0.01, 1.0), airlight)
+                source = f"the tracks ({fit.tracks} points, {fit.observations} observations)"
     sigma = np.clip(sigma, 1e-3 / extent, 10.0 / extent)
-    info(f"train: medium initialised from haze-lines on {len(picks)} views: airlight "
+    info(f"train: medium initialised from {source} on {len(picks)} views: airlight "
          f"{np.array2string(airlight, precision=3)}, extinction {np.array2string(sigma, precision=4)} per unit")
     return MediumInit(airlight=tuple(float(a) for a in airlight), sigma=tuple(float(s) for s in sigma),
                       sigma_back=tuple(float(s) for s in sigma) if cfg.kind == "water" else None,

@@ -25,18 +25,22 @@ from .config import TrainConfig, upgrade_record
 
 
 class ExponentialDecay:
-    """lr(s) = lr · (lr_final / lr)^(s / max_steps) for groups with ``lr_final``; others stay constant."""
+    """lr(s) = lr · (lr_final / lr)^(s / max_steps) for groups with ``lr_final``; others stay constant. A
+    group with ``hold_steps`` runs at ``hold_scale`` times that for its first ``hold_steps`` steps (a model's
+    parameters that must wait while others settle)."""
 
     def __init__(self, optimizer: torch.optim.Optimizer, max_steps: int):
         self.optimizer = optimizer
         self.max_steps = max_steps
         self.base = [(g["lr"], g.get("lr_final")) for g in optimizer.param_groups]
+        self.hold = [(int(g.get("hold_steps", 0)), float(g.get("hold_scale", 1.0))) for g in optimizer.param_groups]
         self.last_step = 0
 
     def set_step(self, step: int) -> None:
         t = min(max(step / self.max_steps, 0.0), 1.0)
-        for group, (lr, lr_final) in zip(self.optimizer.param_groups, self.base):
-            group["lr"] = lr if lr_final is None else math.exp((1 - t) * math.log(lr) + t * math.log(lr_final))
+        for group, (lr, lr_final), (hold, scale) in zip(self.optimizer.param_groups, self.base, self.hold):
+            rate = lr if lr_final is None else math.exp((1 - t) * math.log(lr) + t * math.log(lr_final))
+            group["lr"] = rate * scale if step < hold else rate
         self.last_step = step
 
     def state_dict(self) -> dict[str, Any]:
