@@ -230,6 +230,38 @@ def _track_observations(dataset, views: list[int]) -> tuple[np.ndarray, np.ndarr
     return table[:, 4], colour, track
 
 
+def _hazelines_sigma(dataset, picks: list[int], shrunk: dict, airlight: np.ndarray, kind: str,
+                     default_sigma: float) -> np.ndarray:
+    """The per-channel median of −ln t / d over the SfM observations in ``picks``, t from haze-lines with
+    ``airlight`` fixed (``default_sigma`` where no observation says anything)."""
+    from ..hazelines import estimate_transmission
+
+    samples: list[np.ndarray] = []
+    by_view: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {i: [] for i in picks}
+    for track in dataset.tracks:
+        for view_index, pixel in zip(track.view_indices, track.pixels):
+            if int(view_index) in by_view:
+                by_view[int(view_index)].append((track.xyz, pixel))
+    for i in picks:
+        if not by_view[i]:
+            continue
+        image, scale = shrunk[i]
+        trans = estimate_transmission(image, airlight, medium=kind)  # [h, w, 3]
+        xyz = np.array([p for p, _ in by_view[i]])
+        pix = np.array([q for _, q in by_view[i]]) * scale
+        h, w = trans.shape[:2]
+        cols = np.clip(np.floor(pix[:, 0]).astype(int), 0, w - 1)
+        rows = np.clip(np.floor(pix[:, 1]).astype(int), 0, h - 1)
+        t = trans[rows, cols]  # [M, 3]
+        dist = np.linalg.norm(xyz - dataset.views[i].center, axis=1)
+        ok = (dist > 1e-6) & np.all((t > _T_RANGE[0]) & (t < _T_RANGE[1]), axis=1)
+        if ok.any():
+            samples.append(-np.log(t[ok]) / dist[ok, None])
+    if samples:
+        return np.median(np.concatenate(samples), axis=0)
+    return np.full(3, default_sigma)
+
+
 def initial_medium(dataset, cfg) -> MediumInit:
     """The starting airlight and extinction for ``cfg`` (the hybrid options) on ``dataset``."""
     extent = scene_extent(dataset)
@@ -244,37 +276,12 @@ def initial_medium(dataset, cfg) -> MediumInit:
         return MediumInit(airlight=tuple(float(a) for a in np.clip(airlight, 0.01, 1.0)),
                           sigma=(default_sigma,) * 3, sun_dir=up,
                           background=tuple(float(a) for a in np.clip(airlight, 0.01, 0.99)))
-    from ..hazelines import estimate_airlight, estimate_transmission
+    from ..hazelines import estimate_airlight
 
     # water: the veiling light of the open-water region (TPAMI 2020); fog: Hough voting (ICCP 2017)
     airlight = np.median(np.array([estimate_airlight(im, medium=cfg.kind) for im, _ in shrunk.values()]), axis=0)
     airlight = np.clip(airlight, 0.01, 1.0)
-    samples: list[np.ndarray] = []
-    by_view: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {i: [] for i in picks}
-    for track in dataset.tracks:
-        for view_index, pixel in zip(track.view_indices, track.pixels):
-            if int(view_index) in by_view:
-                by_view[int(view_index)].append((track.xyz, pixel))
-    for i in picks:
-        if not by_view[i]:
-            continue
-        image, scale = shrunk[i]
-        trans = estimate_transmission(image, airlight, medium=cfg.kind)  # [h, w, 3]
-        xyz = np.array([p for p, _ in by_view[i]])
-        pix = np.array([q for _, q in by_view[i]]) * scale
-        h, w = trans.shape[:2]
-        cols = np.clip(np.floor(pix[:, 0]).astype(int), 0, w - 1)
-        rows = np.clip(np.floor(pix[:, 1]).astype(int), 0, h - 1)
-        t = trans[rows, cols]  # [M, 3]
-        dist = np.linalg.norm(xyz - dataset.views[i].center, axis=1)
-        ok = (dist > 1e-6) & np.all((t > _T_RANGE[0]) & (t < _T_RANGE[1]), axis=1)
-        if ok.any():
-            samples.append(-np.log(t[ok]) / dist[ok, None])
-    if samples:
-        sigma = np.median(np.concatenate(samples), axis=0)
-    else:
-        sigma = np.full(3, default_sigma)
-    source = "haze-lines"
+    sigma, source = None, "haze-lines"
     if cfg.init == "tracks" and cfg.kind == "fog":
         dist, colour, track = _track_observations(dataset, train_idx)
         if len(dist):
@@ -288,6 +295,8 @@ def initial_medium(dataset, cfg) -> MediumInit:
                 thick = there & (fit.sigma * np.median(dist) >= _THIN)
                 airlight = np.where(thick, np.clip(fit.airlight, 0.01, 1.0), airlight)
                 source = f"the tracks ({fit.tracks} points, {fit.observations} observations)"
+    if sigma is None:  # haze-lines' transmission only where the track fit did not give σ
+        sigma = _hazelines_sigma(dataset, picks, shrunk, airlight, cfg.kind, default_sigma)
     sigma = np.clip(sigma, 1e-3 / extent, 10.0 / extent)
     info(f"train: medium initialised from {source} on {len(picks)} views: airlight "
          f"{np.array2string(airlight, precision=3)}, extinction {np.array2string(sigma, precision=4)} per unit")
