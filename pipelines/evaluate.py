@@ -4,7 +4,8 @@ Writes ``WORK/eval/<run>/``::
 
     metrics.json    psnr, ssim, lpips (test views, foggy photo vs render), delta_psnr, psnr_std,
                     color_var, depth_var, anchors; with ground truth gt_clean_psnr, gt_clean_ssim,
-                    gt_clean_psnr_surfaces, gt_depth_absrel, gt_depth_fraction, airlight_err
+                    gt_clean_psnr_surfaces, gt_depth_absrel, gt_depth_fraction, airlight_err (and for fog,
+                    airlight_err_effective: against the veil the photos show, sun included)
     per_view.json   the image metrics of each test view
     report.html     metric table, plots, training curves and an image grid per test view (opens offline)
     plots/  images/ what the report shows
@@ -22,7 +23,9 @@ element. Ground truth (``--gt`` or ``gt/`` beside the photos, the layout `synth`
 gt/clean over the whole image (and, as a diagnostic, over the pixels whose true depth is finite: the
 clean colour of the sky cannot be seen through a thick medium), depth AbsRel over the pixels where the
 truth is finite and the render hit something (with the fraction of such pixels), and ‖Â − A‖₂ for models
-that report an airlight.
+that report an airlight. In fog, also ‖Â − A_eff‖₂, A_eff the veil the test photos show
+(`metrics.groundtruth.effective_airlight`: the least-squares A of the true in-scatter against 1 − t), which
+holds the view-independent share of a sun's in-scatter that gt/medium.json's ambient A leaves out.
 """
 
 from __future__ import annotations
@@ -92,7 +95,8 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
     truth when ``gt_dir`` is given. ``lpips``: a loaded `metrics.lpips.LPIPS`, or None to leave it out."""
     from .losses import ssim
     from .metrics.consistency import backproject, color_variance, delta_psnr, depth_variance
-    from .metrics.groundtruth import read_gt_airlight, read_gt_clean, read_gt_depth
+    from .metrics.groundtruth import (effective_airlight, read_gt_airlight, read_gt_clean, read_gt_depth,
+                                      read_gt_kind)
     from .metrics.lpips import MIN_SIDE as LPIPS_MIN_SIDE  # AlexNet's pooling leaves nothing of less
     from .scene.views import camera_from_view
 
@@ -109,7 +113,7 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
         for k, v in enumerate(track.view_indices):
             by_view.setdefault(int(v), []).append((a, k))
 
-    per_view, images = [], {}
+    per_view, images, veils = [], {}, []
     # A model that renders single pixels (a NeRF, where a whole image costs seconds) renders only the
     # anchors' pixels of the views that are not test views; they are the same numbers as in its image.
     by_pixel = getattr(model, "render_pixels", None)
@@ -129,6 +133,9 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
                 row["lpips"] = float(lpips(rgb, photo))
             if gt_dir is not None:
                 row.update(_gt_view(clean, depth.numpy(), gt_dir, view.name, photo.numpy()))
+                veil = row.pop("_veil", None)
+                if veil is not None:
+                    veils.append(veil)
             per_view.append(row)
             if keep_images:
                 images[view.name] = {"input": photo.numpy(), "render": rgb.numpy(), "clean": clean.numpy(),
@@ -177,6 +184,12 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
             metrics["airlight_err_max"] = float(np.abs(learned - truth).max())
             metrics["airlight"] = [round(float(a), 4) for a in learned]
             metrics["airlight_true"] = [float(a) for a in truth]
+            # fog with a sun: the veil the photos show holds the sun's view-independent share too
+            effective = effective_airlight(veils) if read_gt_kind(gt_dir) == "fog" else None
+            if effective is not None:
+                metrics["airlight_effective"] = [round(float(a), 4) for a in effective]
+                metrics["airlight_err_effective"] = float(np.linalg.norm(learned - effective))
+                metrics["airlight_err_effective_max"] = float(np.abs(learned - effective).max())
     metrics["test_views"] = len(per_view)
     return Scores(metrics=metrics, per_view=per_view, images=images)
 
@@ -204,6 +217,8 @@ def _gt_view(clean: torch.Tensor, depth: np.ndarray, gt_dir: Path, name: str,
             if photo is not None and trans is not None and inscatter is not None:
                 oracle = torch.from_numpy(oracle_clean(photo, trans, inscatter)).float()
                 out["gt_oracle_psnr_surfaces"] = psnr_capped(oracle[surfaces], truth_t[surfaces])
+            if trans is not None and (inscatter is not None or photo is not None):  # for the effective airlight
+                out["_veil"] = (inscatter if inscatter is not None else photo - truth * trans, trans)
     if true_depth is not None:
         absrel, fraction = depth_absrel(depth, true_depth, depth > 0)
         out["gt_depth_absrel"], out["gt_depth_fraction"] = absrel, fraction

@@ -473,3 +473,28 @@ def test_the_saved_inscatter_makes_the_oracle_exact(tmp_path: Path):
     # and without --inscatter nothing more is written (the sample scenes stay as they are)
     plain = run(replace(cfg, out=tmp_path / "plain", inscatter=False))
     assert not (plain / "gt" / "inscatter").exists()
+
+
+def test_effective_airlight_is_the_ambient_one_without_a_sun_and_brighter_with_one(tmp_path: Path):
+    """A_eff, the least-squares A of S = A (1 − t), is gt/medium.json's A where the in-scatter is ambient only
+    (from the saved S, and from the 8-bit photo minus J t), and brighter in every channel with a sun."""
+    from pipelines.metrics.groundtruth import effective_airlight, read_gt_array, read_gt_kind
+
+    found = {}
+    for sun in (0.0, 3.0):
+        scene = run(SynthConfig(out=tmp_path / f"sun{sun}", preset="fog", density=0.12, sun_scatter=sun,
+                                inscatter=True, **TINY))
+        gt = scene / "gt"
+        assert read_gt_kind(gt) == "fog"
+        names = sorted(p.name for p in (scene / "images").glob("*.png"))
+        found[sun] = effective_airlight([(read_gt_array(gt, "inscatter", n), read_gt_array(gt, "transmission", n))
+                                         for n in names])
+        if sun == 0.0:
+            from_photos = effective_airlight([
+                (read_rgb(scene / "images" / n) - read_rgb(gt / "clean" / n) * read_gt_array(gt, "transmission", n),
+                 read_gt_array(gt, "transmission", n)) for n in names])
+            assert from_photos == pytest.approx(found[sun], abs=0.01)
+    airlight = np.asarray(json.loads((tmp_path / "sun0.0" / "gt" / "medium.json").read_text())["airlight"])
+    assert found[0.0] == pytest.approx(airlight, abs=1e-3)
+    assert np.all(found[3.0] > airlight + 0.01), (found[3.0], airlight)
+    assert effective_airlight([(np.zeros((4, 4, 3)), np.ones((4, 4, 3)))]) is None  # no medium: no veil to fit

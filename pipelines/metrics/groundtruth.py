@@ -58,6 +58,32 @@ def read_gt_airlight(gt_dir: Path) -> np.ndarray | None:  # [3]
     return None if value is None else np.asarray(value, np.float64)
 
 
+def effective_airlight(views: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray | None:  # -> [3]
+    """The isotropic veil that the photos of a fog scene show: the A of I = J t + A (1 − t) fitted by least
+    squares per channel, A_c = Σ S_c (1 − t_c) / Σ (1 − t_c)², over ``views``, pairs of in-scatter S
+    (gt/inscatter, or the photo minus J t) and transmission t, each [H, W, 3]. With a sun, S holds the sun's
+    in-scatter as well, and the part of it that does not change with the view direction looks exactly like a
+    brighter airlight: this, not gt/medium.json's A (the ambient part alone), is what a model whose phase
+    function is not the renderer's can find. None when no pixel has any medium."""
+    num, den = np.zeros(3), np.zeros(3)
+    for inscatter, transmission in views:
+        veil = 1.0 - np.asarray(transmission, np.float64)
+        num += (np.asarray(inscatter, np.float64) * veil).reshape(-1, 3).sum(0)
+        den += (veil * veil).reshape(-1, 3).sum(0)
+    return num / den if np.all(den > 1e-9) else None
+
+
+def read_gt_kind(gt_dir: Path) -> str | None:
+    """gt/medium.json's ``preset`` (fog, underwater, clear), or None without one."""
+    path = Path(gt_dir) / "medium.json"
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text(encoding="utf-8")).get("preset")
+    except json.JSONDecodeError as exc:
+        raise UserError(f"not valid JSON ({exc.msg})", path) from None
+
+
 def depth_absrel(pred: np.ndarray, truth: np.ndarray, hit: np.ndarray) -> tuple[float | None, float]:
     """AbsRel = mean |D − D*| / D* over pixels where the true depth is finite and the render hit
     something (``hit``); returns (AbsRel or None when no pixel qualifies, the fraction of the
