@@ -20,6 +20,11 @@ surfaces (pixels whose true depth is finite), depth AbsRel, the airlight (veilin
 time. The oracle is the test photos inverted with the true medium, (I − S) / t, scored the same way: what a
 perfect method could recover from those 8-bit photos. One JSON line per scene, then one summary line per
 kind of scene (median and worst) with the goals of issue 21 checked.
+
+``--ceiling`` also trains 3dgs on the scene's clean images (gt/clean, the same poses, seed points, steps and
+seed) and scores it the same way: what this backbone reproduces of the clean image when it has no medium to
+take off at all. The oracle gap then splits into the backbone's own part (oracle − ceiling), which no
+medium model can close at these sizes and steps, and the medium's part (ceiling − hybrid).
 """
 
 from __future__ import annotations
@@ -89,6 +94,14 @@ def make_scene(cache: Path, name: str, mode: str) -> tuple[Path, Path]:
     return scene, work
 
 
+def clean_workspace(scene: Path, work: Path) -> Path:
+    """A workspace whose photos are the scene's clean images (gt/clean), with the same poses and seed."""
+    clean = work.parent / "work-clean"
+    _cli("calibrate", str(scene / "gt" / "clean"), "-o", str(clean), "--colmap", str(scene / "sparse" / "0"))
+    _cli("seed", str(clean))
+    return clean
+
+
 def train_and_score(scene: Path, work: Path, kind: str, model: str, steps: int, seed: int, extra: list[str],
                     reuse: bool) -> dict[str, object]:
     medium = [] if model in ("3dgs", "nerf") else ["--medium", "water" if kind == "water" else "fog"]
@@ -101,7 +114,8 @@ def train_and_score(scene: Path, work: Path, kind: str, model: str, steps: int, 
     manifest = json.loads((work / "train" / model / "manifest.json").read_text())
     return {"test_psnr": metrics.get("psnr"), "clean_surfaces": metrics.get("gt_clean_psnr_surfaces"),
             "clean": metrics.get("gt_clean_psnr"), "absrel": metrics.get("gt_depth_absrel"),
-            "airlight_err": metrics.get("airlight_err"), "oracle_surfaces": metrics.get("gt_oracle_psnr_surfaces"),
+            "airlight_err": metrics.get("airlight_err"),
+            "airlight_err_effective": metrics.get("airlight_err_effective"), "oracle_surfaces": metrics.get("gt_oracle_psnr_surfaces"),
             "train_s": manifest["result"]["train_s"], "wall_s": round(wall, 1),
             "step_ms": round(1000 * manifest["result"]["train_s"] / max(manifest["result"]["steps"], 1), 2)}
 
@@ -115,7 +129,8 @@ def scene_line(name: str, kind: str, rows: dict[str, dict]) -> dict[str, object]
                                "settings": SCENES[name][1], **{m: {k: _round(v) for k, v in r.items()}
                                                                for m, r in rows.items()}}
     base, hyb = rows.get("3dgs"), rows.get("hybrid")
-    oracle = next((r["oracle_surfaces"] for r in rows.values() if r.get("oracle_surfaces") is not None), None)
+    oracle = next((r["oracle_surfaces"] for m, r in rows.items()  # the ceiling's photos are clean: no oracle there
+                   if m != "ceiling" and r.get("oracle_surfaces") is not None), None)
     line["oracle_surfaces"] = _round(oracle)
     if base and hyb:
         line["clean_gain"] = _round(hyb["clean_surfaces"] - base["clean_surfaces"])
@@ -125,6 +140,12 @@ def scene_line(name: str, kind: str, rows: dict[str, dict]) -> dict[str, object]
         line["step_time_ratio"] = _round(hyb["step_ms"] / base["step_ms"])
     if hyb and oracle is not None:
         line["oracle_gap"] = _round(oracle - hyb["clean_surfaces"])
+    ceiling = rows.get("ceiling")
+    if ceiling and ceiling.get("clean_surfaces") is not None:
+        if oracle is not None:  # the part of the oracle gap that is the backbone's, not the medium's
+            line["oracle_to_ceiling"] = _round(oracle - ceiling["clean_surfaces"])
+        if hyb:
+            line["ceiling_gap"] = _round(ceiling["clean_surfaces"] - hyb["clean_surfaces"])
     return line
 
 
@@ -149,12 +170,20 @@ def summary(kind: str, lines: list[dict]) -> dict[str, object]:
     errors = stat("airlight_err", "hybrid")
     if errors:
         out["airlight_err_median"] = _round(statistics.median(errors))
+    effective = stat("airlight_err_effective", "hybrid")
+    if effective:  # fog: against the veil the photos show, the sun's share included
+        out["airlight_err_effective_median"] = _round(statistics.median(effective))
+        out["airlight_err_effective_worst"] = _round(max(effective))
     better = [l["absrel_better"] for l in lines if "absrel_better" in l]
     if better:
         out["absrel_better"] = f"{sum(better)}/{len(better)}"
     gaps = stat("oracle_gap")
     if gaps:
         out["oracle_gap_median"] = _round(statistics.median(gaps))
+    for key in ("oracle_to_ceiling", "ceiling_gap"):
+        values = stat(key)
+        if values:
+            out[f"{key}_median"], out[f"{key}_worst"] = _round(statistics.median(values)), _round(max(values))
     ratios = stat("step_time_ratio")
     if ratios:
         out["step_time_ratio_median"] = _round(statistics.median(ratios))
@@ -186,6 +215,8 @@ def main() -> None:
     parser.add_argument("--train-args", default="", help="more train options for the models with a medium")
     parser.add_argument("--reuse", default="", help="models whose finished runs are kept when up to date "
                                                     "(e.g. 3dgs while changing only the medium)")
+    parser.add_argument("--ceiling", action="store_true", help="also train 3dgs on the clean images (gt/clean): "
+                                                                   "the backbone's own limit, beside the oracle")
     parser.add_argument("--out", type=Path, default=None, help="also append the JSON lines to this file")
     args = parser.parse_args()
     mode = "full" if args.full else "sweep"
@@ -203,6 +234,11 @@ def main() -> None:
         scene, work = make_scene(args.cache, name, mode)
         rows = {m: train_and_score(scene, work, kind, m, steps, args.seed, extra if m not in ("3dgs", "nerf") else [],
                                    m in reuse) for m in models}
+        if args.ceiling:
+            ceiling = train_and_score(scene, clean_workspace(scene, work), kind, "3dgs", steps, args.seed, [],
+                                      "ceiling" in reuse)
+            rows["ceiling"] = {k: v for k, v in ceiling.items()
+                               if k not in ("oracle_surfaces", "airlight_err", "airlight_err_effective")}
         line = scene_line(name, kind, rows)
         lines.append(line)
         _emit(line, args.out)
@@ -211,7 +247,7 @@ def main() -> None:
         if chosen:
             _emit(summary(kind, chosen), args.out)
     _emit({"bench": "generalize_run", "mode": mode, "steps": steps, "scenes": len(lines), "models": models,
-           "train_args": args.train_args, "wall_min": round((time.perf_counter() - t0) / 60, 1)}, args.out)
+           "ceiling": args.ceiling, "train_args": args.train_args, "wall_min": round((time.perf_counter() - t0) / 60, 1)}, args.out)
 
 
 def _emit(line: dict, out: Path | None) -> None:

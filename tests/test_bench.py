@@ -287,3 +287,38 @@ def test_a_model_this_build_lacks_is_named(monkeypatch):
     # the default (all seven) leaves it out instead, in the bench's order
     assert check_models(None) == ("3dgs", "hybrid", "full", "full-no-hl", "full-no-mf", "full-no-fr")
     assert check_models(("full", "3dgs", "full")) == ("3dgs", "full")
+
+
+def _bench_generalize():
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_generalize.py"
+    spec = importlib.util.spec_from_file_location("bench_generalize", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_generalize_splits_the_oracle_gap_at_the_clean_photo_ceiling():
+    """bench_generalize --ceiling: 3dgs trained on the clean photos splits the oracle gap into the backbone's
+    part (oracle − ceiling) and the medium's (ceiling − hybrid); the ceiling's own eval, whose photos are
+    clean, never stands in for the oracle; the summary reports the median and the worst of both."""
+    bench = _bench_generalize()
+
+    def row(clean, test=30.0, oracle=None):
+        return {"test_psnr": test, "clean_surfaces": clean, "absrel": 0.1, "airlight_err": 0.02,
+                "oracle_surfaces": oracle, "step_ms": 10.0}
+
+    lines = []
+    for name, (base, hyb, ceiling) in {"fog-light": (20.0, 26.0, 28.0), "fog-noisy": (15.0, 24.0, 25.0),
+                                       "fog-dark-sky": (12.0, 18.0, 27.0)}.items():
+        rows = {"ceiling": row(ceiling, oracle=99.0), "3dgs": row(base, oracle=50.0), "hybrid": row(hyb)}
+        lines.append(bench.scene_line(name, "fog", rows))
+    first = lines[0]
+    assert first["oracle_surfaces"] == 50.0 and first["oracle_gap"] == 24.0
+    assert first["oracle_to_ceiling"] == 22.0 and first["ceiling_gap"] == 2.0
+    assert first["oracle_to_ceiling"] + first["ceiling_gap"] == first["oracle_gap"]
+    out = bench.summary("fog", lines)
+    assert out["ceiling_gap_median"] == 2.0 and out["ceiling_gap_worst"] == 9.0
+    assert out["oracle_to_ceiling_median"] == 23.0 and out["oracle_to_ceiling_worst"] == 25.0
+    assert out["goals"]["oracle_gap_median_below_8db"] is False
