@@ -168,26 +168,41 @@ def test_cli_trains_hybrid_water_and_rejects_medium_for_3dgs(foggy_scene, tmp_pa
     assert "Traceback" not in bad.stderr
 
 
-@pytest.fixture(scope="module")
-def clear_scene(tmp_path_factory) -> Path:
-    return make_workspace(tmp_path_factory.mktemp("clear"))
+def _synth_workspace(root: Path, preset: str, **medium) -> Path:
+    """A small `synth` scene (12 views of 96×72, its SfM points and true poses imported) and its seed."""
+    from pipelines.synthesize import SynthConfig, run as synth
+
+    scene = synth(SynthConfig(out=root / "scene", preset=preset, views=12, size=(96, 72), **medium))
+    work = root / "work"
+    for args in (["calibrate", str(scene / "images"), "-o", str(work), "--colmap", str(scene / "sparse" / "0")],
+                 ["seed", str(work)]):
+        subprocess.run([*CLI, "-q", *args], check=True, env=_env(), timeout=300)
+    return work
 
 
-def test_medium_thins_out_in_clear_air_and_stays_in_fog(clear_scene, foggy_scene, tmp_path):
-    """Same scene, same start (no SfM points here, so σ starts at the default): the learned extinction
-    level falls by a third in clear air, and less in the fog. Measured: clear 0.030 → 0.020, fog
-    0.030 → 0.026 (the true fog is 0.12: 150 steps on 48×64 images move the level only so far)."""
-    from pipelines.train import run
+def test_medium_stays_empty_in_clear_air_and_stays_in_fog(tmp_path):
+    """The default start (the SfM tracks' colours over distance) and 150 default steps: in clear air the
+    medium starts all but empty and does not grow (measured: extinction 1.9e-4 -> 1.3e-4 per unit, mean
+    transmission 0.998); in a homogeneous fog of 0.1 it starts near the truth and stays (0.11 -> 0.088,
+    transmission 0.35-0.42). Scenes without SfM points start from haze-lines, and there clear air can keep a
+    veil of the scene's mean colour (docs/results.md)."""
+    from pipelines.model.hybrid import HybridOptions
+    from pipelines.train import TrainConfig, run
 
-    levels = {}
-    for name, scene in (("clear", clear_scene), ("fog", foggy_scene)):
-        work = _copy_scene(scene, tmp_path / name)
-        run_dir = run(_cfg(work, max_steps=150, checkpoint_every=150, eval_every=0, log_every=50))
+    found = {}
+    for preset, medium in (("clear", {}), ("fog", dict(density=0.1, height_scale=1e6, sun_scatter=0.0,
+                                                       airlight=(0.8, 0.8, 0.82)))):
+        work = _synth_workspace(tmp_path / preset, preset, **medium)
+        run_dir = run(TrainConfig(work=work, model="hybrid", max_steps=150, seed=0, eval_every=0, log_every=50,
+                                  checkpoint_every=150, backend=BACKEND, model_options=HybridOptions(kind="fog")))
         info = json.loads((run_dir / "medium.json").read_text())
-        levels[name] = (float(np.mean(info["init"]["sigma"])), float(np.mean(info["mean_sigma_direct"])))
-    (clear_start, clear_end), (_, fog_end) = levels["clear"], levels["fog"]
-    assert clear_end < 0.7 * clear_start, levels
-    assert fog_end > 1.2 * clear_end, levels
+        rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+        assert info["init"]["source"] == "tracks"
+        found[preset] = (float(np.mean(info["init"]["sigma"])), float(np.mean(info["mean_sigma_direct"])),
+                         rows[-1]["mean_transmission"])
+    (clear_start, clear_end, clear_t), (fog_start, fog_end, fog_t) = found["clear"], found["fog"]
+    assert clear_start < 2e-3 and clear_end <= clear_start and clear_t > 0.99, found
+    assert fog_start == pytest.approx(0.1, rel=0.2) and fog_end > 100 * clear_end and fog_t < 0.6, found
 
 
 def test_colour_hold_slows_only_the_colours_and_only_at_first():

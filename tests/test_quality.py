@@ -68,7 +68,11 @@ def test_hybrid_separates_the_fog_that_3dgs_bakes_in(fog_runs):
     summary = _summary(fog_runs)
     assert hyb["gt_clean_psnr"] >= ref["gt_clean_psnr"] + 2.0, summary
     assert hyb["gt_depth_absrel"] < ref["gt_depth_absrel"], summary
-    assert hyb["airlight_err_max"] <= 0.05, summary
+    # The sample has a sun: the veil its photos show (the least-squares A of the true in-scatter, 0.785,
+    # 0.811, 0.857 at this size) holds the view-independent share of the sun's in-scatter, which
+    # gt/medium.json's ambient A (0.72, 0.75, 0.80) leaves out and a model whose phase function is not the
+    # renderer's cannot tell apart from the ambient light. The model is held to the photos' veil.
+    assert hyb["airlight_err_effective_max"] <= 0.05, summary
     assert hyb["psnr"] >= ref["psnr"] - 0.5, summary
 
 

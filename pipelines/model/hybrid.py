@@ -68,15 +68,16 @@ class HybridOptions(ModelOptions):
     lr_final: float = 5e-5  # the rate decays exponentially to this over the run (--medium-lr sets lr / 10)
     scale_lr: float = 1e-2  # the global extinction log-scale (the level of the whole medium) ...
     scale_lr_final: float = 1e-3  # ... decayed to this
-    # the global lights. Issue 21's sweep is best at 1e-2 for these and the far colour (with --medium-init
-    # tracks); not the default, because on the fog sample the airlight then overshoots (0.098 against the
-    # 0.05 bar at 1000 steps) and without SfM points clear air keeps its medium (docs/results.md)
-    lights_lr: float = option(5e-4, "--medium-lights-lr", "Learning rate of the medium's global lights (ambient "
+    # the global lights and the far colour: a handful of numbers, not a field, so a fast rate cannot carry
+    # scene detail. Issue 21's sweep (docs/results.md): at the grid's 5e-4 the light fog's airlight stays
+    # where haze-lines put it (0.36 against 0.72-0.80), the Gaussians take the haze and the photos' fit
+    # falls 5 dB below 3dgs; at 1e-2 the worst fog scene goes from -4.3 to +3.9 dB on the surfaces
+    lights_lr: float = option(1e-2, "--medium-lights-lr", "Learning rate of the medium's global lights (ambient "
                               "and sun), decayed 10× over the run.")
-    lights_lr_final: float = 5e-5  # ... decayed to this (--medium-lights-lr sets lights_lr / 10)
-    far_lr: float = option(5e-4, "--medium-far-lr", "Learning rate of the colour beyond the far bound (the sky), "
+    lights_lr_final: float = 1e-3  # ... decayed to this (--medium-lights-lr sets lights_lr / 10)
+    far_lr: float = option(1e-2, "--medium-far-lr", "Learning rate of the colour beyond the far bound (the sky), "
                            "decayed 10× over the run.")
-    far_lr_final: float = 5e-5  # ... decayed to this (--medium-far-lr sets far_lr / 10)
+    far_lr_final: float = 1e-3  # ... decayed to this (--medium-far-lr sets far_lr / 10)
     height_trend: bool = option(False, "--medium-height-trend", "Learn a global exponential trend of the extinction "
                                 "with height (off by default: on issue 21's sweep it cost up to 4.7 dB).",
                                 sets=True)
@@ -85,7 +86,7 @@ class HybridOptions(ModelOptions):
     colour_hold: int = option(0, "--colour-hold", "Steps at the start during which the Gaussians' colours learn "
                               "at a tenth of their rate, so that the medium takes the haze first.")
     tv_weight: float = option(1e-3, "--medium-tv", "Weight of the medium's total-variation prior.")
-    init: str = option("hazelines", "--medium-init", "Start the airlight and extinction from the SfM tracks' "
+    init: str = option("tracks", "--medium-init", "Start the airlight and extinction from the SfM tracks' "
                        "colours over distance (fog), single-image haze-lines, or defaults.",
                        choices=("tracks", "hazelines", "default"))
     init_views: int = 8  # views the haze-lines initialisation looks at

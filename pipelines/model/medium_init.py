@@ -1,8 +1,8 @@
 """Starting values of the medium from the photos: the SfM tracks' colours over distance, or single-image
 haze-lines plus the SfM points' depths.
 
-``init="tracks"`` (fog; opt-in, see docs/results.md): the airlight and extinction come from the SfM tracks, fitted over all
-the training views at once (`fit_from_tracks`). A surface point seen from several distances changes colour
+``init="tracks"`` (the default; fog, see docs/results.md): the airlight and extinction come from the SfM
+tracks, fitted over all the training views at once (`fit_from_tracks`). A surface point seen from several distances changes colour
 only through the medium, I = A + (J − A) e^{−σ d}, so one homogeneous (σ, A) per channel and one clean
 colour J per track are fitted to every observation by least squares. This needs no single-image prior,
 so it holds in light haze and clear air, where haze-lines' airlight vote has little to go on (issue 21's
@@ -11,8 +11,8 @@ the tracks' colour change to be there at all, σ starts near zero; where it is t
 airlight is, A comes from haze-lines. Water, whose two extinctions this fit does not separate, and
 scenes with fewer than MIN_FIT_TRACKS multi-view tracks start as with ``init="hazelines"``.
 
-``init="hazelines"`` (the default): for ``init_views`` training views spread evenly over the split (shrunk to at most
-320 pixels wide):
+``init="hazelines"`` (and the fallback of "tracks"): for ``init_views`` training views spread evenly over
+the split (shrunk to at most 320 pixels wide):
 
 - airlight A_v by haze-lines Hough voting (Berman et al., ICCP 2017), for water the veiling light of the
   open-water region (TPAMI 2020); the start value is the per-channel median over the views;
