@@ -129,8 +129,9 @@ def scene_line(name: str, kind: str, rows: dict[str, dict]) -> dict[str, object]
                                "settings": SCENES[name][1], **{m: {k: _round(v) for k, v in r.items()}
                                                                for m, r in rows.items()}}
     base, hyb = rows.get("3dgs"), rows.get("hybrid")
-    oracle = next((r["oracle_surfaces"] for m, r in rows.items()  # the ceiling's photos are clean: no oracle there
-                   if m != "ceiling" and r.get("oracle_surfaces") is not None), None)
+    oracle = None if kind == "clear" else next(  # clear air: the photo is its own oracle (the PSNR cap)
+        (r["oracle_surfaces"] for m, r in rows.items()  # the ceiling's photos are clean: no oracle there
+         if m != "ceiling" and r.get("oracle_surfaces") is not None), None)
     line["oracle_surfaces"] = _round(oracle)
     if base and hyb:
         line["clean_gain"] = _round(hyb["clean_surfaces"] - base["clean_surfaces"])
@@ -167,7 +168,7 @@ def summary(kind: str, lines: list[dict]) -> dict[str, object]:
     diffs = stat("test_psnr_diff")
     if diffs:
         out.update(test_psnr_diff_worst=_round(min(diffs)), test_psnr_diff_median=_round(statistics.median(diffs)))
-    errors = stat("airlight_err", "hybrid")
+    errors = stat("airlight_err", "hybrid") if kind != "clear" else []  # no medium: no airlight to find
     if errors:
         out["airlight_err_median"] = _round(statistics.median(errors))
     effective = stat("airlight_err_effective", "hybrid")

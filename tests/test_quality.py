@@ -20,7 +20,7 @@ import pytest
 from .test_train import BACKEND, CLI, REPO, _env
 
 # Steps per scene at DOWNSCALE 2 (100×75, a quarter of the pixels; the bench runs the full 200×150):
-# at 600 steps the fog's learned airlight is still 0.054 off (bar 0.05), the water already passes.
+# with the defaults before issue 21, at 600 steps the fog's learned airlight was still 0.054 off (bar 0.05).
 STEPS = {"fog": 1000, "water": 600}
 DOWNSCALE = 2
 DARK_SKY_STEPS = 800
