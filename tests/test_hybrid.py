@@ -14,7 +14,7 @@ import torch
 from pipelines.common.checkpoint import latest_checkpoint, load_checkpoint
 from pipelines.common.errors import UserError
 
-from .test_train import BACKEND, CLI, _copy_scene, _env, make_workspace
+from .test_train import BACKEND, CLI, _copy_scene, _env, import_scene, make_workspace
 
 FOG_SIGMA = 0.12
 FOG_AIRLIGHT = np.array([0.7, 0.72, 0.76])
@@ -173,11 +173,7 @@ def _synth_workspace(root: Path, preset: str, **medium) -> Path:
     from pipelines.synthesize import SynthConfig, run as synth
 
     scene = synth(SynthConfig(out=root / "scene", preset=preset, views=12, size=(96, 72), **medium))
-    work = root / "work"
-    for args in (["calibrate", str(scene / "images"), "-o", str(work), "--colmap", str(scene / "sparse" / "0")],
-                 ["seed", str(work)]):
-        subprocess.run([*CLI, "-q", *args], check=True, env=_env(), timeout=300)
-    return work
+    return import_scene(scene, root / "work")
 
 
 def test_medium_stays_empty_in_clear_air_and_stays_in_fog(tmp_path):

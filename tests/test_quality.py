@@ -12,12 +12,11 @@ it is asserted over the surfaces, where the truth is observable at all.
 from __future__ import annotations
 
 import json
-import subprocess
 from pathlib import Path
 
 import pytest
 
-from .test_train import BACKEND, CLI, REPO, _env
+from .test_train import BACKEND, REPO, import_scene
 
 # Steps per scene at DOWNSCALE 2 (100×75, a quarter of the pixels; the bench runs the full 200×150):
 # with the defaults before issue 21, at 600 steps the fog's learned airlight was still 0.054 off (bar 0.05).
@@ -32,9 +31,7 @@ def _train_both(scene: Path, work: Path, medium: str, steps: int | None = None,
     from pipelines.model.hybrid import HybridOptions
     from pipelines.train import TrainConfig, load_run, run, sh_degree_at
 
-    for args in (["calibrate", str(scene / "images"), "-o", str(work), "--colmap", str(scene / "sparse" / "0")],
-                 ["seed", str(work)]):
-        subprocess.run([*CLI, "-q", *args], check=True, env=_env(), timeout=300)
+    import_scene(scene, work)
     scores = {}
     steps = steps or STEPS[medium]
     for model in ("3dgs", "hybrid"):

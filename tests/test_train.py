@@ -44,6 +44,14 @@ def scene(tmp_path_factory) -> Path:
     return make_workspace(tmp_path_factory.mktemp("scene"))
 
 
+def import_scene(scene: Path, work: Path) -> Path:
+    """WORK/calibrate and WORK/seed of a `synth` scene with its true poses (calibrate --colmap)."""
+    for args in (["calibrate", str(scene / "images"), "-o", str(work), "--colmap", str(scene / "sparse" / "0")],
+                 ["seed", str(work)]):
+        subprocess.run([*CLI, "-q", *args], check=True, env=_env(), timeout=300)
+    return work
+
+
 def _copy_scene(scene: Path, dest: Path) -> Path:
     import shutil
 

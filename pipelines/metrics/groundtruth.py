@@ -47,14 +47,19 @@ def oracle_clean(photo: np.ndarray, transmission: np.ndarray, inscatter: np.ndar
     return np.clip((np.asarray(photo, np.float64) - inscatter) / np.maximum(transmission, t_min), 0.0, 1.0)
 
 
-def read_gt_airlight(gt_dir: Path) -> np.ndarray | None:  # [3]
+def _read_gt_medium(gt_dir: Path) -> dict:
+    """gt/medium.json, or {} when the scene has none; a file that is not JSON is a UserError."""
     path = Path(gt_dir) / "medium.json"
     if not path.is_file():
-        return None
+        return {}
     try:
-        value = json.loads(path.read_text(encoding="utf-8")).get("airlight")
+        return json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as exc:
         raise UserError(f"not valid JSON ({exc.msg})", path) from None
+
+
+def read_gt_airlight(gt_dir: Path) -> np.ndarray | None:  # [3]
+    value = _read_gt_medium(gt_dir).get("airlight")
     return None if value is None else np.asarray(value, np.float64)
 
 
@@ -75,13 +80,7 @@ def effective_airlight(views: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray
 
 def read_gt_kind(gt_dir: Path) -> str | None:
     """gt/medium.json's ``preset`` (fog, underwater, clear), or None without one."""
-    path = Path(gt_dir) / "medium.json"
-    if not path.is_file():
-        return None
-    try:
-        return json.loads(path.read_text(encoding="utf-8")).get("preset")
-    except json.JSONDecodeError as exc:
-        raise UserError(f"not valid JSON ({exc.msg})", path) from None
+    return _read_gt_medium(gt_dir).get("preset")
 
 
 def depth_absrel(pred: np.ndarray, truth: np.ndarray, hit: np.ndarray) -> tuple[float | None, float]:
