@@ -3,15 +3,17 @@
 Prints one JSON line: wall time and peak memory of both, their ratio, and both registration counts.
 Goal: the same images registered, and no slower than the COLMAP CLI.
 
-``--sequence``: instead, video-like sequences, our defaults against the previous defaults side by side:
+``--sequence``: instead, real and synthetic sequences with the defaults, each beside what it must not be
+worse than (registration, models, time):
 
-- the 71 beer frames (540x960, a hand-held orbit): ``calibrate`` as it is now (``--matcher auto`` picks
-  sequential matching with loop closure, 2048 features, a one-thread mapper) against the previous
-  release's defaults, reproduced with flags (``--matcher exhaustive --max-features 8192 --enhance none
-  --no-second-pass --fast``). Goal: all 71 registered in at most half the time.
-- a synthetic underwater sequence rendered by ``synth`` (41 frames at 1280x720 along a 140-degree path,
-  true poses known): auto (sequential) against exhaustive matching, time and camera-centre error after
-  similarity alignment. Goals: at most 120 s on 2 cores, and no less accurate than exhaustive.
+- the 71 beer frames (540x960, a hand-held walk-around video): the defaults against the first pass alone
+  (``--no-second-pass --no-overlay-mask``, which is what the defaults did before when every frame
+  registered at once); the same frames with a burnt-in timestamp, with and without the overlay mask;
+- the six reef frames of ../shared/data/reef6 (real underwater video frames, no poses): the defaults
+  against the first pass alone;
+- a synthetic underwater sequence rendered by ``synth`` (41 frames at 1280x720 along a 140-degree path):
+  auto (sequential) against exhaustive matching, with the camera-centre error after similarity alignment;
+- a murky synthetic scene (30 views, mean transmission 0.085): registration and the worst camera.
 
 Images: 25 consecutive frames of ../shared/data/beer (0053-0070, 0000-0006), resized to 540x960, the same
 subset the tests use. Both tools run with one shared SIMPLE_RADIAL camera, SIFT on the CPU with
@@ -100,11 +102,42 @@ def _centre_errors(work: Path, truth_model: Path) -> dict:
     return {"max_pct": round(100 * float(err.max()), 4), "rms_pct": round(100 * float(np.sqrt((err**2).mean())), 4)}
 
 
-PREVIOUS_DEFAULTS = ("--matcher", "exhaustive", "--max-features", "8192", "--enhance", "none", "--no-second-pass",
-                     "--fast")
+FIRST_PASS_ONLY = ("--no-second-pass", "--no-overlay-mask")  # the defaults before issue 22 when all registered
+REEF = BEER.parents[1] / "reef6"
+
+
+def _one_model(report: dict) -> bool:
+    """Every image registered, in the one model kept."""
+    return report["registered"] == report["total"]
+
+
+def _stamp_copy(source: Path, out: Path) -> None:
+    """The frames with a dive-camera timestamp burnt into the top-left corner (seconds advance 3 a frame)."""
+    import cv2
+
+    out.mkdir()
+    for i, path in enumerate(sorted(source.iterdir())):
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+        text = f"2026-08-14  10:{21 + (37 + 3 * i) // 60:02d}:{(37 + 3 * i) % 60:02d}"
+        scale = image.shape[0] / 720
+        for colour, thickness in (((0, 0, 0), max(2, round(3 * scale))), ((255, 255, 255), max(1, round(scale)))):
+            cv2.putText(image, text, (round(16 * scale), round(36 * scale)), cv2.FONT_HERSHEY_SIMPLEX, 0.9 * scale,
+                        colour, thickness, cv2.LINE_AA)
+        cv2.imwrite(str(out / path.name), image, [cv2.IMWRITE_JPEG_QUALITY, 95])
+
+
+def _case(images: Path, work: Path, *flags: str) -> dict:
+    seconds, report = _calibrate(images, work, *flags)
+    return {"s": round(seconds, 2), "registered": report["registered"], "total": report["total"],
+            "models_first_pass": report["models"]["first_pass"], "models_second_pass": report["models"].get("second_pass"),
+            "joined": report["models"].get("joined", 0), "second_pass": report["second_pass"],
+            "overlay": report["overlay"]["reason"], "matcher": report["matcher"]["used"],
+            "pairs": report["matcher"]["pairs"], "timings_s": report["timings_s"],
+            "reproducible": report["determinism"]["reproducible"]}
 
 
 def sequence_main() -> None:
+    """Real and synthetic sequences with the defaults, each beside the run it must not be worse than."""
     if not BEER.is_dir():
         sys.exit(f"bench_calibrate: test data not found at {BEER}")
     import cv2
@@ -117,43 +150,50 @@ def sequence_main() -> None:
             image = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
             image = cv2.resize(image, (540, 960), interpolation=cv2.INTER_AREA)
             cv2.imwrite(str(frames / path.name), image, [cv2.IMWRITE_JPEG_QUALITY, 95])
-        previous_s, previous = _calibrate(frames, tmp / "previous", *PREVIOUS_DEFAULTS)
-        ours_s, ours = _calibrate(frames, tmp / "ours")
+        result: dict = {"benchmark": "calibrate_sequence", "cpu_count": os.cpu_count()}
+        # The 71 beer frames: the defaults against the first pass alone (what the defaults did before the
+        # second pass and the overlay mask, when every frame registered in the first pass).
+        result["beer"] = _case(frames, tmp / "beer_ours")
+        result["beer_first_pass_only"] = _case(frames, tmp / "beer_first", *FIRST_PASS_ONLY)
+        # The same frames with a burnt-in timestamp: the defaults (mask found) against no mask.
+        stamped = tmp / "beer_stamped"
+        _stamp_copy(frames, stamped)
+        result["beer_timestamp"] = _case(stamped, tmp / "stamped_ours")
+        result["beer_timestamp_unmasked"] = _case(stamped, tmp / "stamped_plain", "--no-overlay-mask")
+        if REEF.is_dir():  # six real reef frames, no poses: the defaults against the first pass alone
+            result["reef6"] = _case(REEF, tmp / "reef_ours")
+            result["reef6_first_pass_only"] = _case(REEF, tmp / "reef_first", *FIRST_PASS_ONLY)
 
         scene = tmp / "synthetic"
         subprocess.run([str(Path(sys.executable).parent / "scatter-recon"), "-q", "synth", str(scene), "--preset",
                         "underwater", "--views", "41", "--size", "1280x720", "--arc", "140", "--gt", "test"],
                        check=True, stdout=subprocess.DEVNULL)
-        auto_s, auto = _calibrate(scene / "images", tmp / "seq_auto")
-        exhaustive_s, exhaustive = _calibrate(scene / "images", tmp / "seq_exhaustive", "--matcher", "exhaustive")
-        auto_err = _centre_errors(tmp / "seq_auto", scene / "sparse" / "0")
-        exhaustive_err = _centre_errors(tmp / "seq_exhaustive", scene / "sparse" / "0")
-        result = {
-            "benchmark": "calibrate_sequence",
-            "cpu_count": os.cpu_count(),
-            "beer_frames": len(list(frames.iterdir())),
-            "beer_previous_defaults_s": round(previous_s, 2),
-            "beer_previous_registered": previous["registered"],
-            "beer_s": round(ours_s, 2),
-            "beer_registered": ours["registered"],
-            "beer_matcher": ours["matcher"]["used"],
-            "beer_pairs": {"ours": ours["matcher"]["pairs"], "previous": previous["matcher"]["pairs"]},
-            "beer_timings_s": {"ours": ours["timings_s"], "previous": previous["timings_s"]},
-            "ratio": round(ours_s / previous_s, 3),  # goal: <= 0.5 with every frame registered
-            "synthetic_1280x720_frames": auto["total"],
-            "synthetic_auto_s": round(auto_s, 2),
-            "synthetic_auto_registered": auto["registered"],
-            "synthetic_auto_matcher": auto["matcher"]["used"],
-            "synthetic_auto_centre_error": auto_err,
-            "synthetic_exhaustive_s": round(exhaustive_s, 2),
-            "synthetic_exhaustive_registered": exhaustive["registered"],
-            "synthetic_exhaustive_centre_error": exhaustive_err,
-            "goal": "beer: all registered, ratio <= 0.5; synthetic: auto <= 120 s, error no worse than exhaustive",
-        }
-        result["meets_goal"] = (
-            result["beer_registered"] == result["beer_frames"] and result["ratio"] <= 0.5
-            and auto_s <= 120 and auto["registered"] == auto["total"]
-            and auto_err["max_pct"] <= max(exhaustive_err["max_pct"] * 1.1, exhaustive_err["max_pct"] + 0.05)
+        result["synthetic_1280x720"] = _case(scene / "images", tmp / "seq_auto")
+        result["synthetic_1280x720"]["centre_error"] = _centre_errors(tmp / "seq_auto", scene / "sparse" / "0")
+        result["synthetic_1280x720_exhaustive"] = _case(scene / "images", tmp / "seq_exhaustive", "--matcher",
+                                                        "exhaustive")
+        result["synthetic_1280x720_exhaustive"]["centre_error"] = _centre_errors(tmp / "seq_exhaustive",
+                                                                                 scene / "sparse" / "0")
+        murky = tmp / "murky"
+        subprocess.run([str(Path(sys.executable).parent / "scatter-recon"), "-q", "synth", str(murky), "--preset",
+                        "underwater", "--views", "30", "--size", "320x240", "--beta-d", "0.7,0.35,0.29", "--beta-b",
+                        "0.7,0.35,0.29", "--noise-std", "0.01", "--gt", "test"], check=True, stdout=subprocess.DEVNULL)
+        result["murky_30"] = _case(murky / "images", tmp / "murky_ours")
+        result["murky_30"]["centre_error"] = _centre_errors(tmp / "murky_ours", murky / "sparse" / "0")
+
+        beer, first = result["beer"], result["beer_first_pass_only"]
+        result["ratio"] = round(beer["s"] / first["s"], 3)  # goal: <= 1 (within run-to-run noise, ~10 %)
+        synthetic, exhaustive = result["synthetic_1280x720"], result["synthetic_1280x720_exhaustive"]
+        result["goal"] = ("every case all registered in one model; beer no slower than the first pass alone; "
+                          "synthetic <= 120 s and no less accurate than exhaustive; murky worst camera < 2 %")
+        result["meets_goal"] = bool(
+            all(_one_model(result[k]) for k in ("beer", "beer_timestamp", "synthetic_1280x720", "murky_30")
+                + (("reef6",) if "reef6" in result else ()))
+            and result["ratio"] <= 1.1
+            and synthetic["s"] <= 120
+            and synthetic["centre_error"]["max_pct"] <= max(exhaustive["centre_error"]["max_pct"] * 1.1,
+                                                            exhaustive["centre_error"]["max_pct"] + 0.05)
+            and result["murky_30"]["centre_error"]["max_pct"] < 2.0
         )
         print(json.dumps(result))
 

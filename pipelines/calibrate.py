@@ -4,18 +4,20 @@ Writes ``WORK/calibrate/``::
 
     images/        undistorted images (PINHOLE)        sparse/   the undistorted model (COLMAP bin)
     database.db    features and matches (SfM only)     report.json   registration statistics
-    manifest.json  inputs, config, outputs, timings
+    manifest.json  inputs, config, outputs, timings    overlay_mask.png  the SIFT mask, when one was found
 
 SfM (pycolmap, in-process): optional enhancement of the photos for feature extraction only
-(pipelines.scene.enhance; the undistorted images are always the original pixels), SIFT with settings for
-low contrast when the photos are, exhaustive or sequential matching with loop closure by retrieval
-(pipelines.scene.sequence), incremental mapping, a second pass with permissive settings for the images
-that did not register, and undistortion of the largest model. The same photos and seed give the same
+(pipelines.scene.enhance; the undistorted images are always the original pixels), a SIFT mask over
+burnt-in overlays (pipelines.scene.overlay), SIFT with settings for low contrast when the photos are,
+exhaustive or sequential matching with loop closure by retrieval (pipelines.scene.sequence), incremental
+mapping, a second pass with more features for the images the largest model lacks (pipelines.scene.sfm),
+and undistortion of the largest model. The same photos and seed give the same
 poses to the last bit on the CPU (see the note in pipelines.scene.sfm); report.json records every choice.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import shutil
 from dataclasses import dataclass
@@ -32,6 +34,7 @@ from .scene import colmap as colmap_io
 from .scene import sfm
 
 MATCHERS = ("auto", "exhaustive", "sequential")
+OVERLAY_MODES = ("auto", "off")
 # SIFT features per image (COLMAP's default is 8192). Matching is quadratic in it and bundle adjustment
 # grows with it: on 41 synthetic 1280x720 frames (5.5 k descriptors a frame at 4096, the cap counting
 # keypoints before their second orientations) 4096 took 130 s on 2 cores and 2048 took 71 s, with camera
@@ -54,6 +57,7 @@ class CalibrateConfig:
     single_camera: bool = True
     max_image_size: int = 1600
     mask: Path | None = None
+    overlay: str = "auto"  # auto: find burnt-in overlays (timestamps, logos) and mask them for SIFT; off
     skip_bad: bool = False
     min_registered: float = 0.5
     seed: int = 0
@@ -85,6 +89,7 @@ def run(cfg: CalibrateConfig) -> Path:
         ctx.outputs.update(
             {"images": "images", "sparse": "sparse", "report": "report.json"}
             | ({"database": "database.db"} if cfg.colmap is None else {})
+            | ({"overlay_mask": "overlay_mask.png"} if report.get("overlay", {}).get("masked") else {})
         )
         ctx.extra["summary"] = {k: report[k] for k in ("registered", "total", "num_points3D")}
         print_report(report)
@@ -103,6 +108,8 @@ def _validate(cfg: CalibrateConfig) -> None:
 
     if cfg.enhance not in METHODS:
         raise UserError(f"unknown enhancement {cfg.enhance!r}; choose one of {', '.join(METHODS)}")
+    if cfg.overlay not in OVERLAY_MODES:
+        raise UserError(f"unknown overlay mode {cfg.overlay!r}; choose auto or off")
     if cfg.max_features < 64:
         raise UserError(f"--max-features must be at least 64, got {cfg.max_features}")
     if not 0.0 < cfg.min_registered <= 1.0:
@@ -135,8 +142,12 @@ def _run_sfm(cfg: CalibrateConfig, names: list[str], ctx: StageContext) -> dict:
     opts = sfm_options(cfg)
 
     with ctx.timed("enhance"):
-        plan, feature_dir = _enhance(cfg, names, ctx.staging)
-    profile = "low-contrast" if plan.low_contrast and cfg.enhance != "none" else "default"
+        plan_enhance, feature_dir = _enhance(cfg, names, ctx.staging)
+    profile = "low-contrast" if plan_enhance.low_contrast and cfg.enhance != "none" else "default"
+    with ctx.timed("overlay"):
+        overlay_record, overlay_masks = _overlay_masks(cfg, names, ctx.staging)
+    if overlay_masks is not None:
+        opts = dataclasses.replace(opts, mask=overlay_masks)
     database = ctx.staging / "database.db"
     extraction = sfm.sift_options(opts, profile, device)
     with ctx.timed("extract"):
@@ -163,14 +174,17 @@ def _run_sfm(cfg: CalibrateConfig, names: list[str], ctx: StageContext) -> dict:
         rec.write(str(model_dir))
     passes = {name: 1 for name in sfm.registered_names(rec)} if rec is not None else {}
     missing_first = [n for n in names if n not in passes]
+    second_plan = None
     if missing_first and cfg.second_pass:
+        first_pass_s = sum(ctx.timings.get(k, 0.0) for k in ("extract", "match", "map"))
         with ctx.timed("second_pass"):
-            second = sfm.second_pass(opts, names, missing_first, feature_dir, database,
-                                  model_dir if rec is not None else None, sfm_dir, device, pairs)
+            second, second_plan = sfm.second_pass(opts, names, missing_first, feature_dir, database,
+                                           model_dir if rec is not None else None, sfm_dir, device, pairs,
+                                           profile, first_pass_s)
         if second is not None:
             rec = second
             rec.write(str(model_dir))
-            passes.update({name: 2 for name in sfm.registered_names(rec) if name not in passes})
+            passes = {name: passes.get(name, 2) for name in sfm.registered_names(rec)}
     if rec is None:
         raise UserError(
             f"structure from motion failed: no model could be built from {len(names)} images "
@@ -188,7 +202,9 @@ def _run_sfm(cfg: CalibrateConfig, names: list[str], ctx: StageContext) -> dict:
     report = colmap_io.model_statistics(rec, names)
     report["matcher"] = choice
     report["num_models"] = len(models)
-    report["enhance"] = plan.record()
+    report["models"] = {"first_pass": sorted((m.num_reg_images() for m in models.values()), reverse=True)}
+    report["enhance"] = plan_enhance.record()
+    report["overlay"] = overlay_record
     report["sift"] = sfm.sift_record(extraction, profile)
     report["guided_matching"] = bool(matching.guided_matching)
     report["registered_in_pass"] = {name: passes[name] for name in names if name in passes}
@@ -196,19 +212,30 @@ def _run_sfm(cfg: CalibrateConfig, names: list[str], ctx: StageContext) -> dict:
         report["second_pass"] = "off (--no-second-pass)"
     elif len(missing_first) == 0:
         report["second_pass"] = "not needed: every image registered in the first pass"
+    elif second_plan.skipped:
+        report["second_pass"] = second_plan.skipped
     else:
         added = sum(v == 2 for v in passes.values())
-        report["second_pass"] = f"tried {len(missing_first)} image(s), registered {added}"
+        report["second_pass"] = (f"tried {len(second_plan.tried)} image(s) with {len(second_plan.neighbours)} registered "
+                                 f"neighbours, registered {added}" + (", stopped at its time budget"
+                                                                      if second_plan.budget_hit else ""))
+    if second_plan is not None:
+        report["second_pass_detail"] = second_plan.record()
+        report["models"]["second_pass"] = second_plan.models
+        report["models"]["joined"] = second_plan.joined
+    budget_hit = second_plan is not None and second_plan.budget_hit
     report["determinism"] = {
         "seed": cfg.seed, "image_ids": "name order",
         "mapper_threads": "all (--fast)" if cfg.fast else 1,
-        "reproducible": not cfg.fast and not use_cuda,
+        "reproducible": not cfg.fast and not use_cuda and not budget_hit,
     }
 
     with ctx.timed("undistort"):
         # Undistort from the original photos: the enhanced copies were for feature extraction only.
         colmap_io.undistort(model_dir, cfg.images, ctx.staging)
     shutil.rmtree(sfm_dir)
+    if overlay_masks is not None:
+        shutil.rmtree(overlay_masks)
     if feature_dir != Path(cfg.images):
         shutil.rmtree(feature_dir)
     report["normalization"] = colmap_io.normalization(ctx.staging / "sparse")
@@ -250,6 +277,49 @@ def _enhance(cfg: CalibrateConfig, names: list[str], staging: Path):
     return plan, out
 
 
+def _overlay_masks(cfg: CalibrateConfig, names: list[str], staging: Path) -> tuple[dict, Path | None]:
+    """Find burnt-in overlays and write COLMAP masks for them: (the report's record, the mask folder or None).
+
+    ``--mask`` wins: the user's masks are used as they are and nothing is looked for. The mask found is
+    also kept as ``overlay_mask.png`` in the stage folder, to look at.
+    """
+    import cv2
+
+    from .scene import overlay
+
+    if cfg.mask is not None:
+        return {"masked": False, "reason": "not checked: --mask given"}, None
+    if cfg.overlay == "off":
+        return {"masked": False, "reason": "not checked: --no-overlay-mask"}, None
+
+    def grey(name: str) -> np.ndarray:  # half size: text strokes a few pixels wide survive it
+        data = np.fromfile(str(Path(cfg.images) / name), dtype=np.uint8)
+        image = cv2.imdecode(data, cv2.IMREAD_REDUCED_GRAYSCALE_2 | cv2.IMREAD_IGNORE_ORIENTATION)
+        if image is None:
+            raise UserError("cannot be read as an image", Path(cfg.images) / name)
+        return image
+
+    from .io.images import read_image
+
+    first = read_image(Path(cfg.images) / names[0])
+    with console.status("looking for burnt-in overlays"):
+        found = overlay.detect(names, grey, (first.shape[1], first.shape[0]))
+    record = found.record()
+    if found.mask is None:
+        return record, None
+    info(f"calibrate: overlay: {found.reason}")
+    _, png = cv2.imencode(".png", found.mask)
+    atomic.write_bytes(staging / "overlay_mask.png", png.tobytes())
+    folder = staging / ".overlay_masks"
+    folder.mkdir()
+    for name in names:  # COLMAP reads <mask_path>/<image name>.png
+        target = folder / f"{name}.png"
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_bytes(png.tobytes())
+    record["mask_file"] = "overlay_mask.png"
+    return record, folder
+
+
 # ------------------------------------------------------------------------------------------ import
 
 
@@ -280,6 +350,8 @@ def print_report(report: dict) -> None:
         shown = ", ".join(report["unregistered"][:8]) + (" …" if len(report["unregistered"]) > 8 else "")
         table.add_row("not registered", shown)
     table.add_row("3-D points", str(report["num_points3D"]))
+    if "overlay" in report:
+        table.add_row("overlay", report["overlay"]["reason"])
     table.add_row("mean track length", f"{report['mean_track_length']:.2f}")
     table.add_row("mean reprojection error", f"{report['mean_reprojection_error_px']:.3f} px")
     for step, seconds in report.get("timings_s", {}).items():

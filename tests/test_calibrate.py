@@ -73,6 +73,8 @@ def test_sfm_on_real_beer_subset_matches_shipped_model(beer_subset, tmp_path):
     assert result.exit_code == 0, result.output
     report = json.loads((work / "calibrate" / "report.json").read_text())
     assert report["registered"] == report["total"] == 25
+    assert report["models"]["first_pass"] == [25]  # one model, nothing left for a second pass
+    assert report["overlay"]["masked"] is False
     assert report["mean_reprojection_error_px"] < 1.0
     reference = centres(need_shared("beer", "sparse", "0"))
     radius = colmap_io.scene_normalization(np.array(list(reference.values())))["radius"]
@@ -82,6 +84,66 @@ def test_sfm_on_real_beer_subset_matches_shipped_model(beer_subset, tmp_path):
     # Measured over repeated runs: RMS 0.44-0.53 %, worst camera 0.84-1.55 % of the scene radius.
     assert rms < 0.01, f"camera centres differ by {rms:.2%} (RMS) of the scene radius"
     assert errors.max() < 0.02, f"worst camera centre is off by {errors.max():.2%} of the scene radius"
+
+
+def test_real_video_with_a_burnt_in_timestamp_stays_one_model(beer_subset, tmp_path):
+    # 12 frames of the beer walk-around with a dive-camera timestamp stamped into the top-left corner of
+    # every frame (the seconds advance 3 a frame): the defaults find it, keep SIFT off it and register
+    # every frame in one model, as on the clean frames.
+    import cv2
+
+    stamped = tmp_path / "stamped"
+    stamped.mkdir()
+    consecutive = [p for p in sorted(beer_subset.iterdir()) if p.name >= "0053"][:12]  # 0053 ... 0064
+    for i, path in enumerate(consecutive):
+        image = cv2.imread(str(path))
+        text = f"2026-08-14  10:21:{(7 + 3 * i) % 60:02d}"
+        for colour, thickness in (((0, 0, 0), 4), ((255, 255, 255), 1)):
+            cv2.putText(image, text, (16, 48), cv2.FONT_HERSHEY_SIMPLEX, 1.2, colour, thickness, cv2.LINE_AA)
+        cv2.imwrite(str(stamped / path.name), image, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    work = tmp_path / "work"
+    result = invoke("calibrate", stamped, "-o", work)
+    assert result.exit_code == 0, result.output
+    report = json.loads((work / "calibrate" / "report.json").read_text())
+    assert report["registered"] == report["total"] == 12
+    assert max(report["models"].get("second_pass") or report["models"]["first_pass"]) == 12
+    found = report["overlay"]
+    assert found["masked"] is True and "overlay" in result.output
+    # The region is the stamp's corner: top left, a few per cent of the frame.
+    (x0, y0, x1, y1), = found["regions"]
+    assert x0 < 20 and y0 < 30 and 360 < x1 < 540 and y1 < 90 and found["fraction"] < 0.06
+    mask = cv2.imread(str(work / "calibrate" / found["mask_file"]), cv2.IMREAD_GRAYSCALE)
+    assert mask.shape == (960, 540) and (mask[y0:y1, x0:x1] == 0).all() and (mask == 0).sum() == (x1 - x0) * (y1 - y0)
+    assert not (work / "calibrate" / ".overlay_masks").exists()
+    reference = centres(need_shared("beer", "sparse", "0"))
+    radius = colmap_io.scene_normalization(np.array(list(reference.values())))["radius"]
+    errors = centre_alignment_errors(centres(work / "calibrate" / "sparse"), reference, radius)
+    assert float(np.sqrt(np.mean(errors**2))) < 0.01 and errors.max() < 0.02
+
+
+def test_second_pass_plan_reextracts_what_did_not_register_with_its_best_neighbours():
+    from pipelines.scene.sfm import NEIGHBOURS_PER_IMAGE, SECOND_PASS_FEATURES, plan_second_pass
+
+    names = [f"{i:02d}.jpg" for i in range(12)]
+    # 00-09 registered; 10 matches 9, 8 and 7 well; 11 shares 3 raw matches with anything at most.
+    raw = {(names[i], names[i + 1]): 400 for i in range(9)}
+    raw |= {(names[7], names[10]): 60, (names[8], names[10]): 90, (names[9], names[10]): 200,
+            (names[10], names[11]): 3, (names[2], names[10]): 1}
+    cap = 2048
+    locations = {n: 2048 for n in names} | {names[8]: 900}  # 08 had fewer features than the cap allows
+    plan = plan_second_pass(names, names[10:], locations, raw, cap, have_model=True, budget_s=30.0)
+    assert plan.tried == [names[10]]  # 11 cannot be helped: 3 raw matches at most
+    # Its registered neighbours by raw matches (02, with one match, is no neighbour), at most five.
+    assert plan.neighbours == [names[7], names[8], names[9]] and NEIGHBOURS_PER_IMAGE >= 3
+    assert plan.permissive == [names[8]]  # below the cap: more of the same SIFT would add nothing
+    assert plan.more_features == [names[7], names[9], names[10]]
+    assert plan.record()["features"] == SECOND_PASS_FEATURES and plan.skipped is None
+    # Nothing reachable at all: the pass is skipped, and the reason says so.
+    lone = plan_second_pass(names, [names[11]], locations, raw, cap, have_model=True, budget_s=30.0)
+    assert lone.tried == [] and lone.skipped.startswith("skipped: none of the 1 image(s)")
+    # No model at all: every image is worth one more try.
+    none = plan_second_pass(names, names, locations, {}, cap, have_model=False, budget_s=30.0)
+    assert none.tried == names and none.skipped is None
 
 
 # ---------------------------------------------------------------------------------------- import
@@ -419,7 +481,9 @@ def test_second_pass_registers_what_the_first_could_not(murky, tmp_path):
     report = json.loads((work / "calibrate" / "report.json").read_text())
     assert report["registered"] == 20
     assert set(report["registered_in_pass"].values()) == {2} and len(report["registered_in_pass"]) == 20
-    assert report["second_pass"] == "tried 20 image(s), registered 20"
+    assert report["second_pass"] == "tried 20 image(s) with 0 registered neighbours, registered 20"
+    # The first extraction was below the cap (a few dozen keypoints): so permissive SIFT, not more features.
+    assert report["second_pass_detail"]["permissive_sift"] == 20 and report["second_pass_detail"]["more_features"] == 0
     assert "second_pass" in report["timings_s"]
     truth = centres(murky / "sparse" / "0")
     radius = colmap_io.scene_normalization(np.array(list(truth.values())))["radius"]

@@ -8,6 +8,7 @@ heard; progress comes from calling pycolmap on chunks of images and pairs.
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -248,11 +249,13 @@ def mapping_options(cfg: SfmOptions, device, permissive: bool = False):
 
 
 def map_images(cfg: SfmOptions, database: Path, out: Path, n_images: int, device, input_path: Path | None = None,
-         permissive: bool = False, label: str = "incremental mapping") -> dict:
+         permissive: bool = False, label: str = "incremental mapping", max_runtime_s: float | None = None) -> dict:
     import pycolmap
 
     out.mkdir(parents=True)
     options = mapping_options(cfg, device, permissive)
+    if max_runtime_s is not None:
+        options.max_runtime_seconds = max(1, int(np.ceil(max_runtime_s)))
     registered = {"n": 0}
 
     def next_image() -> None:  # called by the mapper (its thread) before each new image is registered
@@ -269,27 +272,125 @@ def map_images(cfg: SfmOptions, database: Path, out: Path, n_images: int, device
     return models or {}
 
 
-def second_pass(cfg: SfmOptions, names: list[str], missing: list[str], feature_dir: Path, database: Path,
-                 model_dir: Path | None, sfm_dir: Path, device, first_pairs: list[tuple[str, str]]):
-    """Permissive SIFT and matching for the images that did not register, then mapping continues.
+# ---- the second pass: features by need ----
+#
+# The first pass extracts at most --max-features (2048) per image: enough where the photos have texture at
+# every scale, and it keeps matching cheap. COLMAP drops the finest scales first when it caps, so on a
+# repetitive texture (a tiled pool floor) the features kept are the coarse, look-alike ones, and frames drop
+# out or split off into a second model. The second pass re-extracts the images that did not make the
+# largest model, and the registered images they share most matches with (their neighbours), at COLMAP's
+# 8192 (or with permissive SIFT where the cap was not what limited them), re-matches the first pass's pairs
+# that touch them, and maps again, within a time budget.
 
-    A fresh database keeps the registered images' features and matches (same ids, by the ordering
-    pass); the missing images get new features (lower peak threshold, domain-size pooling, affine
-    shape) and are matched against every image with guided matching (when no model was built at all,
-    the first pass's pairs are matched again); the mapper resumes from the first model, if any, with
-    looser registration thresholds. Returns the new model, or None if it is no better.
-    """
+SECOND_PASS_FEATURES = 8192  # COLMAP's default cap
+NEIGHBOURS_PER_IMAGE = 5     # registered images re-extracted with each one that did not register
+MIN_RAW_MATCHES = 15         # an image with fewer raw matches than this to every other image cannot be helped
+MIN_BUDGET_S = 30.0          # the second pass gets as long as the first took, but at least this
+
+
+@dataclass
+class SecondPass:
+    """What the second pass did, for the report."""
+
+    tried: list[str]          # images that had not made the largest model and were worth trying
+    neighbours: list[str]     # registered images re-extracted with them
+    more_features: list[str]  # re-extracted at SECOND_PASS_FEATURES with the first pass's SIFT settings
+    permissive: list[str]     # re-extracted with permissive SIFT (their first extraction was below the cap)
+    budget_s: float
+    skipped: str | None = None
+    budget_hit: bool = False  # a mapper stopped at the budget: then the poses depend on the machine's speed
+    models: list[int] | None = None  # image counts of the models the second mapping built
+    joined: int = 0                  # images of smaller models registered into the largest by the join
+
+    def record(self) -> dict:
+        return {"tried": len(self.tried), "neighbours_reextracted": len(self.neighbours),
+                "more_features": len(self.more_features), "permissive_sift": len(self.permissive),
+                "features": SECOND_PASS_FEATURES, "budget_s": round(self.budget_s, 1), "budget_hit": self.budget_hit, "skipped": self.skipped,
+                "models": self.models, "joined": self.joined}
+
+
+def _first_pass_evidence(database: Path, names: list[str]):
+    """Per image: distinct keypoint locations; per pair of names: raw match counts."""
     import pycolmap
 
-    info(f"calibrate: {len(missing)} image(s) did not register; second pass with permissive settings")
+    with colmap.open_database(database) as db:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        by_id = {v: k for k, v in ids.items()}
+        locations = {}
+        for name in names:
+            keypoints = db.read_keypoints(ids[name])
+            locations[name] = len(np.unique(np.round(keypoints[:, :2], 2), axis=0)) if len(keypoints) else 0
+        raw = {}
+        pair_ids, matches = db.read_all_matches()
+        for pair_id, m in zip(pair_ids, matches):
+            a, b = pycolmap.pair_id_to_image_pair(pair_id)
+            raw[tuple(sorted((by_id[a], by_id[b])))] = len(m)
+    return ids, locations, raw
+
+
+def plan_second_pass(names: list[str], missing: list[str], locations: dict[str, int], raw: dict, cap: int,
+                     have_model: bool, budget_s: float) -> SecondPass:
+    """Which images to re-extract and how (pure: from the first pass's counts)."""
+    registered = [n for n in names if n not in set(missing)]
+    partners: dict[str, list[tuple[int, str]]] = {n: [] for n in names}
+    for (a, b), count in raw.items():
+        partners[a].append((count, b))
+        partners[b].append((count, a))
+    if have_model:
+        tried = [m for m in missing if max((c for c, _ in partners[m]), default=0) >= MIN_RAW_MATCHES]
+    else:
+        tried = list(missing)  # nothing registered: everything is worth one more try
+    if not tried:
+        best = max((c for m in missing for c, _ in partners[m]), default=0)
+        return SecondPass([], [], [], [], budget_s, skipped=(
+            f"skipped: none of the {len(missing)} image(s) that did not register has {MIN_RAW_MATCHES} raw "
+            f"matches with any other image (at most {best}); more features would not connect them"))
+    registered_set = set(registered)
+    neighbours: set[str] = set()
+    for m in tried:
+        ranked = sorted(((c, n) for c, n in partners[m] if n in registered_set and c >= MIN_RAW_MATCHES),
+                        key=lambda t: (-t[0], t[1]))
+        neighbours.update(n for _, n in ranked[:NEIGHBOURS_PER_IMAGE])
+    redo = sorted(set(tried) | neighbours, key=names.index)
+    # A cap below COLMAP's limited an image when it has about as many locations as the cap (orientations
+    # share a location); the others had all SIFT could find at those settings, so lower its threshold.
+    more = [n for n in redo if locations[n] >= 0.95 * cap and cap < SECOND_PASS_FEATURES]
+    permissive = [n for n in redo if n not in set(more)]
+    return SecondPass(tried, sorted(neighbours, key=names.index), more, permissive, budget_s)
+
+
+def second_pass(cfg: SfmOptions, names: list[str], missing: list[str], feature_dir: Path, database: Path,
+                model_dir: Path | None, sfm_dir: Path, device, first_pairs: list[tuple[str, str]], profile: str,
+                first_pass_s: float):
+    """Features by need for the images that did not make the largest model, then mapping again.
+
+    A fresh database keeps every other image's features and the matches among them (same ids, by the
+    ordering pass). The images chosen by ``plan_second_pass`` get new features; the first pass's pairs
+    that touch them are matched again (guided); the mapper starts over, and when it still ends with
+    several models the images of the smaller ones are registered into the largest with looser
+    thresholds (the join). Returns (the new model or None if it is no better, the SecondPass record).
+    """
+    import time
+
+    import pycolmap
+
+    start = time.perf_counter()
+    budget = max(MIN_BUDGET_S, first_pass_s)
+    ids, locations, raw = _first_pass_evidence(database, names)
+    plan = plan_second_pass(names, missing, locations, raw, cfg.max_features, model_dir is not None, budget)
+    if plan.skipped:
+        info(f"calibrate: second pass {plan.skipped}")
+        return None, plan
+    redo = plan.more_features + plan.permissive
+    info(f"calibrate: {len(missing)} image(s) not in the largest model; second pass re-extracts {len(redo)} "
+         f"({len(plan.tried)} of them and {len(plan.neighbours)} registered neighbours), budget {budget:.0f} s")
     second_db = sfm_dir / "database2.db"
     insert_in_order(cfg, names, feature_dir, second_db)
-    keep = set(names) - set(missing)
+    keep = set(names) - set(redo)
     with colmap.open_database(database) as old, colmap.open_database(second_db) as new:
-        ids = {im.name: im.image_id for im in old.read_all_images()}
         new_ids = {im.name: im.image_id for im in new.read_all_images()}
         if ids != new_ids:
-            return None
+            return None, plan
         kept_ids = {ids[n] for n in keep}
         for name in sorted(keep):
             new.write_keypoints(ids[name], old.read_keypoints(ids[name]))
@@ -304,21 +405,52 @@ def second_pass(cfg: SfmOptions, names: list[str], missing: list[str], feature_d
             a, b = pycolmap.pair_id_to_image_pair(pair_id)
             if a in kept_ids and b in kept_ids:
                 new.write_two_view_geometry(a, b, g)
-    extraction = sift_options(cfg, "permissive", device)
-    extract(cfg, missing, feature_dir, second_db, extraction, device, "extract features (second pass)")
-    if len(missing) == len(names):
-        pairs = first_pairs
-    else:
-        pairs = sorted({tuple(sorted((m, other))) for m in missing for other in names if other != m})
-    match(second_db, names, pairs, match_options(cfg, device, guided=True), device, sfm_dir,
-           "match (second pass)", verification_options(cfg, permissive=True), cfg.seed)
-    models = map_images(cfg, second_db, sfm_dir / "pass2", len(names), device, input_path=model_dir, permissive=True,
-                  label="mapping (second pass)")
+    wide = dataclasses.replace(cfg, max_features=max(cfg.max_features, SECOND_PASS_FEATURES))
+    if plan.more_features:
+        extract(wide, plan.more_features, feature_dir, second_db, sift_options(wide, profile, device), device,
+                "extract features (second pass, more features)")
+    if plan.permissive:
+        extract(wide, plan.permissive, feature_dir, second_db, sift_options(wide, "permissive", device), device,
+                "extract features (second pass, permissive)")
+    touched = set(redo)
+    pairs = [p for p in first_pairs if p[0] in touched or p[1] in touched]
+    loose = set(plan.permissive)
+    strict_pairs = [p for p in pairs if not (p[0] in loose or p[1] in loose)]
+    loose_pairs = [p for p in pairs if p[0] in loose or p[1] in loose]
+    # Guided matching pays where features are few (the permissive images); with 8192 a side it is ten times
+    # slower on the CPU than plain matching (reef6: 53 s against 5 s for a dozen pairs).
+    for chosen, permissive in ((strict_pairs, False), (loose_pairs, True)):
+        if chosen:
+            match(second_db, names, chosen, match_options(cfg, device, guided=permissive or profile != "default"),
+                  device, sfm_dir, "match (second pass)", verification_options(cfg, permissive=permissive), cfg.seed)
+
+    def remaining() -> float:
+        return budget - (time.perf_counter() - start)
+
+    def bounded_map(out: Path, **kwargs) -> dict:
+        allowed = max(5.0, remaining())
+        began = time.perf_counter()
+        result = map_images(cfg, second_db, out, len(names), device, max_runtime_s=allowed, **kwargs)
+        plan.budget_hit |= time.perf_counter() - began >= allowed - 0.5
+        return result
+
+    models = bounded_map(sfm_dir / "pass2", permissive=bool(loose), label="mapping (second pass)")
     if not models:
-        return None
+        return None, plan
+    plan.models = sorted((m.num_reg_images() for m in models.values()), reverse=True)
     best = largest(models)
+    if best.num_reg_images() < len(names) and remaining() > 5.0:
+        # The join: the images the new model lacks, those of the smaller models included, registered into it.
+        join_in = sfm_dir / "join_in"
+        join_in.mkdir()
+        best.write(str(join_in))
+        before = best.num_reg_images()
+        joined = bounded_map(sfm_dir / "join", input_path=join_in, permissive=True, label="joining models")
+        if joined and largest(joined).num_reg_images() > before:
+            best = largest(joined)
+            plan.joined = best.num_reg_images() - before
     before = pycolmap.Reconstruction(str(model_dir)).num_reg_images() if model_dir is not None else 0
     if best.num_reg_images() <= before:
-        return None
+        return None, plan
     shutil.move(str(second_db), database)
-    return best
+    return best, plan

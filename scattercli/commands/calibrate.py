@@ -39,6 +39,9 @@ from ..options import force_opt, images_arg, output_opt, seed_opt, threads_opt
               help="Longest side for feature extraction (-1: full size).")
 @click.option("--mask", type=click.Path(path_type=Path), default=None,
               help="Folder of feature masks, <image name>.png, black = ignore (e.g. burned-in timestamps).")
+@click.option("--overlay-mask/--no-overlay-mask", default=True, show_default=True,
+              help="Find burnt-in overlays (a timestamp, a logo: pixels that stay still while the scene "
+                   "moves) and keep SIFT off them. --mask wins where given.")
 @click.option("--skip-bad", is_flag=True, help="Skip unreadable images with a warning instead of failing.")
 @click.option("--min-registered", type=float, default=0.5, show_default=True,
               help="Fail unless at least this fraction of the images registers.")
@@ -50,7 +53,7 @@ from ..options import force_opt, images_arg, output_opt, seed_opt, threads_opt
 def command(images: Path, work: Path, colmap_model: Path | None, matcher: str, camera_model: str,
             single_camera: bool, max_image_size: int, mask: Path | None, skip_bad: bool,
             min_registered: float, device: str, seed: int, force: bool, num_threads: int | None, enhance: str,
-            max_features: int, second_pass: bool, fast: bool) -> None:
+            max_features: int, second_pass: bool, fast: bool, overlay_mask: bool) -> None:
     """Camera poses for the photos in IMAGES, written to WORK/calibrate/.
 
     Runs pycolmap in-process (SIFT, matching, incremental mapping), keeps the largest model and
@@ -69,6 +72,7 @@ def command(images: Path, work: Path, colmap_model: Path | None, matcher: str, c
     run(CalibrateConfig(images=images, work=work, colmap=colmap_model, matcher=matcher,
                         camera_model=camera_model, single_camera=single_camera,
                         max_image_size=max_image_size, mask=mask, skip_bad=skip_bad,
+                        overlay="auto" if overlay_mask else "off",
                         min_registered=min_registered, seed=seed, device=device, force=force,
                         enhance=enhance, max_features=max_features, second_pass=second_pass, fast=fast,
                         num_threads=-1 if num_threads is None else num_threads))
