@@ -129,7 +129,8 @@ def _stamp_copy(source: Path, out: Path) -> None:
 def _case(images: Path, work: Path, *flags: str) -> dict:
     seconds, report = _calibrate(images, work, *flags)
     return {"s": round(seconds, 2), "registered": report["registered"], "total": report["total"],
-            "models_first_pass": report["models"]["first_pass"], "models_second_pass": report["models"].get("second_pass"),
+            "models_first_pass": report["models"]["first_pass"],
+            "models_second_pass": report["models"].get("second_pass"),
             "joined": report["models"].get("joined", 0), "second_pass": report["second_pass"],
             "overlay": report["overlay"]["reason"], "matcher": report["matcher"]["used"],
             "pairs": report["matcher"]["pairs"], "timings_s": report["timings_s"],

@@ -216,9 +216,9 @@ def _run_sfm(cfg: CalibrateConfig, names: list[str], ctx: StageContext) -> dict:
         report["second_pass"] = second_plan.skipped
     else:
         added = sum(v == 2 for v in passes.values())
-        report["second_pass"] = (f"tried {len(second_plan.tried)} image(s) with {len(second_plan.neighbours)} registered "
-                                 f"neighbours, registered {added}" + (", stopped at its time budget"
-                                                                      if second_plan.budget_hit else ""))
+        stopped = ", stopped at its time budget" if second_plan.budget_hit else ""
+        report["second_pass"] = (f"tried {len(second_plan.tried)} image(s) with {len(second_plan.neighbours)} "
+                                 f"registered neighbours, registered {added}{stopped}")
     if second_plan is not None:
         report["second_pass_detail"] = second_plan.record()
         report["models"]["second_pass"] = second_plan.models

@@ -305,8 +305,8 @@ class SecondPass:
     def record(self) -> dict:
         return {"tried": len(self.tried), "neighbours_reextracted": len(self.neighbours),
                 "more_features": len(self.more_features), "permissive_sift": len(self.permissive),
-                "features": SECOND_PASS_FEATURES, "budget_s": round(self.budget_s, 1), "budget_hit": self.budget_hit, "skipped": self.skipped,
-                "models": self.models, "joined": self.joined}
+                "features": SECOND_PASS_FEATURES, "budget_s": round(self.budget_s, 1),
+                "budget_hit": self.budget_hit, "skipped": self.skipped, "models": self.models, "joined": self.joined}
 
 
 def _first_pass_evidence(database: Path, names: list[str]):
@@ -353,7 +353,8 @@ def plan_second_pass(names: list[str], missing: list[str], locations: dict[str, 
         neighbours.update(n for _, n in ranked[:NEIGHBOURS_PER_IMAGE])
     redo = sorted(set(tried) | neighbours, key=names.index)
     # A cap below COLMAP's limited an image when it has about as many locations as the cap (orientations
-    # share a location); the others had all SIFT could find at those settings, so lower its threshold.
+    # share a location). The others already had all that SIFT finds at those settings: they get a lower
+    # threshold instead.
     more = [n for n in redo if locations[n] >= 0.95 * cap and cap < SECOND_PASS_FEATURES]
     permissive = [n for n in redo if n not in set(more)]
     return SecondPass(tried, sorted(neighbours, key=names.index), more, permissive, budget_s)
@@ -366,9 +367,10 @@ def second_pass(cfg: SfmOptions, names: list[str], missing: list[str], feature_d
 
     A fresh database keeps every other image's features and the matches among them (same ids, by the
     ordering pass). The images chosen by ``plan_second_pass`` get new features; the first pass's pairs
-    that touch them are matched again (guided); the mapper starts over, and when it still ends with
-    several models the images of the smaller ones are registered into the largest with looser
-    thresholds (the join). Returns (the new model or None if it is no better, the SecondPass record).
+    that touch them are matched again (guided where the features are few); the mapper starts over,
+    and when it still ends with several models the images of the smaller ones are registered into the
+    largest with looser thresholds (the join). Returns (the new model, or None if it is no better; the
+    SecondPass record).
     """
     import time
 
