@@ -8,10 +8,16 @@
     OUT/gt/inscatter/<name>.npy     float32 [H, W, 3] in-scattered light S = I − J t (``inscatter``), so that
                                     the photo inverted with the true medium, (I − S) / t, is the oracle
     OUT/gt/medium.json              preset, airlight and every medium parameter
+    OUT/gt/exposure.json            per-view RGB gains on images/ (``exposure_jitter`` > 0 only)
     OUT/metadata.json               every parameter, seeds, scene radius, versions
 
 The same config gives byte-identical files (no time stamps or absolute paths are written). ``noise_seed``
 changes only images/ (and its own entry in metadata.json).
+
+``exposure_jitter`` S models a camera that changes exposure and white balance between photos: each
+view's photo (not gt/clean) is multiplied by an RGB gain exp(N(0, S²)) per channel before the sensor
+noise, drawn from its own generator (seeded by ``noise_seed``), so that the noise is the same with and
+without it. The gains go to gt/exposure.json; with S = 0 nothing changes, metadata.json included.
 """
 
 from __future__ import annotations
@@ -94,6 +100,7 @@ class SynthConfig:
     seed: int = 0                                # draws the surface points
     noise_std: float = 0.0                       # Gaussian sensor noise on images/, in [0, 1] units
     noise_seed: int = 0
+    exposure_jitter: float = 0.0                 # per-view RGB gain exp(N(0, S^2)) on images/ only
     chunk: int = 32768                           # rays per batch (memory only; output does not depend on it)
     overwrite: bool = False
 
@@ -165,6 +172,7 @@ def validate(cfg: SynthConfig) -> dict[str, object]:
     _check(cfg.gt in GT_MODES, f"unknown --gt '{cfg.gt}' (choose all or test)")
     _check(cfg.num_points >= 0, f"--num-points must be ≥ 0 (got {cfg.num_points})")
     _nonneg("noise-std", cfg.noise_std)
+    _nonneg("exposure-jitter", cfg.exposure_jitter)
     _check(cfg.chunk >= 1, f"--chunk must be at least 1 (got {cfg.chunk})")
     return medium
 
@@ -250,6 +258,8 @@ def config_record(cfg: SynthConfig, medium: dict[str, object]) -> dict[str, obje
     record = dataclasses.asdict(cfg)
     for key in ("out", "overwrite", "chunk"):
         record.pop(key)
+    if not cfg.exposure_jitter:
+        record.pop("exposure_jitter")  # scenes without it keep the metadata they had before it existed
     record.update({k: medium.get(k) for k in MEDIUM_KEYS})  # resolved values; None: not used by this preset
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in record.items()}
 
@@ -276,12 +286,18 @@ def run(cfg: SynthConfig) -> Path:
         test_views = test_view_indices(len(cameras))
         gt_views = set(range(len(cameras))) if cfg.gt == "all" else set(test_views)
         noise_rng = np.random.default_rng(cfg.noise_seed)
+        exposure_rng = np.random.default_rng([cfg.noise_seed, 1])
+        gains: dict[str, list[float]] = {}
         depths, cleans = [], []
         with progress() as bar:
             task = bar.add_task(f"synth {cfg.preset}", total=len(cameras))
             for i, cam in enumerate(cameras):
                 view = render_view(scene, lighting, cam, medium, chunk=cfg.chunk)
                 observed = view.observed
+                if cfg.exposure_jitter > 0:
+                    gain = np.exp(exposure_rng.normal(0.0, cfg.exposure_jitter, 3)).astype(np.float32)
+                    gains[cam.name] = [float(g) for g in gain]
+                    observed = observed * gain
                 if cfg.noise_std > 0:
                     observed = observed + noise_rng.normal(0.0, cfg.noise_std, observed.shape).astype(np.float32)
                 stem = Path(cam.name).stem
@@ -306,6 +322,10 @@ def run(cfg: SynthConfig) -> Path:
             "underwater": "exp(-beta_d * range); 0 for background rays",
         }[cfg.preset]
         atomic.write_json(staging / "gt" / "medium.json", medium_record)
+        if gains:
+            atomic.write_json(staging / "gt" / "exposure.json", {
+                "exposure_jitter": cfg.exposure_jitter, "model": "images = clip(gain * observed + noise), per RGB channel",
+                "gains": gains})
 
         centers = np.stack([c.center for c in cameras])
         spread = float(np.linalg.norm(centers - centers.mean(axis=0), axis=1).max())

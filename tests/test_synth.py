@@ -498,3 +498,26 @@ def test_effective_airlight_is_the_ambient_one_without_a_sun_and_brighter_with_o
     assert found[0.0] == pytest.approx(airlight, abs=1e-3)
     assert np.all(found[3.0] > airlight + 0.01), (found[3.0], airlight)
     assert effective_airlight([(np.zeros((4, 4, 3)), np.ones((4, 4, 3)))]) is None  # no medium: no veil to fit
+
+
+def test_exposure_jitter_scales_each_photo_by_its_recorded_gain_and_leaves_the_truth(tmp_path: Path):
+    plain = run(SynthConfig(out=tmp_path / "plain", preset="fog", **TINY))
+    jittered = run(SynthConfig(out=tmp_path / "jit", preset="fog", exposure_jitter=0.2, **TINY))
+    record = json.loads((jittered / "gt" / "exposure.json").read_text())
+    gains = record["gains"]
+    assert sorted(gains) == ["0000.png", "0001.png"] and all(len(g) == 3 for g in gains.values())
+    assert len({g for view in gains.values() for g in view}) == 6  # one draw per view and channel
+    assert all(0.3 < g < 3.0 for view in gains.values() for g in view)
+    assert not (plain / "gt" / "exposure.json").exists()
+    for name, gain in gains.items():
+        # The truth is untouched: clean radiance and depth are the same bytes.
+        assert (plain / "gt" / "clean" / name).read_bytes() == (jittered / "gt" / "clean" / name).read_bytes()
+        # The photo is the gain times the unjittered radiance: 8-bit on both sides, so within about one
+        # level where neither side clips.
+        a, b = read_rgb(plain / "images" / name) * 255.0, read_rgb(jittered / "images" / name) * 255.0
+        expected = a * np.asarray(gain)
+        unclipped = (expected < 253) & (b < 254) & (a > 1) & (b > 1)
+        assert unclipped.mean() > 0.5 and np.abs(b - expected)[unclipped].max() < 2.0
+    # Recorded where used, and only there: scenes without jitter keep their metadata as it was.
+    assert json.loads((jittered / "metadata.json").read_text())["config"]["exposure_jitter"] == 0.2
+    assert "exposure_jitter" not in json.loads((plain / "metadata.json").read_text())["config"]

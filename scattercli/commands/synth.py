@@ -70,6 +70,9 @@ def _size(text: str) -> tuple[int, int]:
 @seed_opt
 @click.option("--noise-std", type=float, default=0.0, show_default=True, help="Gaussian sensor noise std on images/ (0–1 units).")
 @click.option("--noise-seed", type=int, default=0, show_default=True, help="Seed of the sensor noise (changes images/ only).")
+@click.option("--exposure-jitter", type=float, default=0.0, show_default=True,
+              help="Per-view RGB gain exp(N(0, S²)) on images/ only, as exposure and white balance change "
+                   "between photos; the gains go to gt/exposure.json.")
 @click.option("--chunk", type=int, default=32768, show_default=True, help="Rays per batch (memory only).")
 @overwrite_opt
 def command(out: Path, **opts) -> None:
