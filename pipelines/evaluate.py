@@ -2,7 +2,9 @@
 
 Writes ``WORK/eval/<run>/``::
 
-    metrics.json    psnr, ssim, lpips (test views, foggy photo vs render), delta_psnr, psnr_std,
+    metrics.json    psnr, ssim, lpips (test views, foggy photo vs render), psnr_affine (after a least-squares
+                    affine colour fit per test view: what exposure and white balance cannot explain),
+                    delta_psnr, psnr_std,
                     color_var, depth_var, anchors; with ground truth gt_clean_psnr, gt_clean_ssim,
                     gt_clean_psnr_surfaces, gt_depth_absrel, gt_depth_fraction, airlight_err (and for fog,
                     airlight_err_effective: against the veil the photos show, sun included)
@@ -45,8 +47,8 @@ from .common.stage import StageContext, run_stage
 from .common.workspace import default_gt_dir
 
 PSNR_CAP = 100.0  # dB: the PSNR of an MSE of 1e-10 and below
-METRIC_KEYS = ("psnr", "ssim", "lpips", "delta_psnr", "psnr_std", "color_var", "depth_var", "anchors",
-               "gt_clean_psnr", "gt_clean_ssim", "gt_clean_psnr_surfaces", "gt_oracle_psnr_surfaces",
+METRIC_KEYS = ("psnr", "psnr_affine", "ssim", "lpips", "delta_psnr", "psnr_std", "color_var", "depth_var",
+               "anchors", "gt_clean_psnr", "gt_clean_ssim", "gt_clean_psnr_surfaces", "gt_oracle_psnr_surfaces",
                "gt_depth_absrel", "gt_depth_fraction", "airlight_err")
 
 
@@ -94,6 +96,7 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
     """One pass over the views: image metrics on the test views, consistency at the SfM anchors, ground
     truth when ``gt_dir`` is given. ``lpips``: a loaded `metrics.lpips.LPIPS`, or None to leave it out."""
     from .losses import ssim
+    from .metrics.image import psnr_affine
     from .metrics.consistency import backproject, color_variance, delta_psnr, depth_variance
     from .metrics.groundtruth import (effective_airlight, read_gt_airlight, read_gt_clean, read_gt_depth,
                                       read_gt_kind)
@@ -128,6 +131,7 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
         if i in test:
             photo = torch.from_numpy(np.ascontiguousarray(dataset.images[i])).float()
             row = {"name": view.name, "psnr": psnr_capped(rgb, photo),
+                   "psnr_affine": min(psnr_affine(rgb, photo), PSNR_CAP),
                    "ssim": float(ssim(rgb, photo)) if min(rgb.shape[:2]) >= 11 else None}
             if lpips is not None and min(rgb.shape[:2]) >= LPIPS_MIN_SIDE:
                 row["lpips"] = float(lpips(rgb, photo))
@@ -164,7 +168,8 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
             observed[rows, cols] = True
             has_depth[rows, cols] = z > 0  # a pixel that sees nothing has no depth to back-project
 
-    metrics: dict[str, Any] = {"psnr": _mean(per_view, "psnr"), "ssim": _mean(per_view, "ssim"),
+    metrics: dict[str, Any] = {"psnr": _mean(per_view, "psnr"), "psnr_affine": _mean(per_view, "psnr_affine"),
+                               "ssim": _mean(per_view, "ssim"),
                                "lpips": _mean(per_view, "lpips") if lpips is not None else None}
     if per_view:
         metrics.update(delta_psnr([r["psnr"] for r in per_view]))

@@ -199,6 +199,8 @@ def test_eval_writes_every_metric_with_ground_truth(trained, evaluated):
             assert isinstance(metrics[key], float) and np.isfinite(metrics[key]), (model, key, metrics[key])
         assert metrics["anchors"] > 0 and 0 < metrics["gt_depth_fraction"] <= 1
         assert metrics["psnr"] == pytest.approx(np.mean([r["psnr"] for r in per_view]))
+        # The affine colour fit is least squares with the identity among its choices: never below the PSNR.
+        assert all(r["psnr_affine"] >= r["psnr"] - 1e-9 for r in per_view)
         assert metrics["delta_psnr"] == pytest.approx(max(r["psnr"] for r in per_view) -
                                                       min(r["psnr"] for r in per_view))
         if lpips.find_weights() is not None:
@@ -378,3 +380,22 @@ def test_eval_scores_the_oracle_where_the_scene_has_its_inscatter(tmp_path):
     scored = _gt_view(render, depth, gt, "v.png", photo.astype(np.float32))
     # the 8-bit photo's rounding, doubled by 1 / t: about 50 dB, far above the grey render
     assert 45 < scored["gt_oracle_psnr_surfaces"] < 100
+
+
+def test_psnr_affine_forgives_an_exposure_and_white_balance_change_but_not_structure():
+    import torch
+
+    from pipelines.metrics.image import affine_color_fit, psnr, psnr_affine
+
+    rng = np.random.default_rng(0)
+    photo = torch.from_numpy(rng.uniform(0.1, 0.8, (24, 32, 3)))
+    # A camera's colour change: a 3x3 mix and an offset. The fit undoes it exactly; plain PSNR does not.
+    mix = torch.tensor([[1.2, 0.05, 0.0], [0.0, 0.9, 0.1], [0.02, 0.0, 1.1]], dtype=torch.float64)
+    shifted = photo @ mix.T + torch.tensor([0.03, -0.02, 0.05], dtype=torch.float64)
+    assert psnr(shifted, photo) < 25.0
+    assert psnr_affine(shifted, photo) > 80.0
+    np.testing.assert_allclose(affine_color_fit(shifted, photo).numpy(), photo.numpy(), atol=1e-6)
+    # Noise is not a colour change: the fit can only lower the error a little (it is least squares, so
+    # never raise it).
+    noisy = photo + torch.from_numpy(rng.normal(0, 0.05, photo.shape))
+    assert psnr(noisy, photo) <= psnr_affine(noisy, photo) < psnr(noisy, photo) + 0.5
