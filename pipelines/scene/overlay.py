@@ -62,6 +62,15 @@ def sample(names: list[str], count: int = SAMPLE_FRAMES) -> list[str]:
     return [names[i] for i in sorted(set(picks.tolist()))]
 
 
+def _gradient(image: np.ndarray) -> np.ndarray:
+    """Sobel gradient magnitude / 4: about the intensity step per pixel."""
+    import cv2
+
+    gx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3)
+    return np.hypot(gx, gy) / 4.0
+
+
 def detect(names: list[str], read_grey: Callable[[str], np.ndarray], size: tuple[int, int]) -> Overlay:
     """Find burnt-in overlays in ``names`` (in sequence order).
 
@@ -80,12 +89,7 @@ def detect(names: list[str], read_grey: Callable[[str], np.ndarray], size: tuple
     stack = np.stack(frames).astype(np.float32) / 255.0
     n = len(frames)
     deviation = stack.std(axis=0)
-    def gradient(image: np.ndarray) -> np.ndarray:
-        gx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3)
-        gy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3)
-        return np.hypot(gx, gy) / 4.0
-
-    edges = gradient(np.median(stack, axis=0))
+    edges = _gradient(np.median(stack, axis=0))
     still = (deviation < STILL_STD) & (edges > EDGE_LEVEL)
     h, w = still.shape
     # Join the characters of a line: a closing wider than the gap between two words (a double space).
@@ -100,7 +104,8 @@ def detect(names: list[str], read_grey: Callable[[str], np.ndarray], size: tuple
         if int(still[labels == k].sum()) < MIN_PIXELS:
             continue
         # The digits that change (seconds) sit beside the still ones along the line: two characters'
-        # width each way (three line heights) covers them; half a line height above and below covers the outline.
+        # width each way (three line heights) covers them; half a line height above and below covers
+        # the outline.
         pad_x, pad_y = 3 * bh, max(1, bh // 2)
         x0, y0 = max(0, x - pad_x), max(0, y - pad_y)
         x1, y1 = min(w, x + bw + pad_x), min(h, y + bh + pad_y)

@@ -331,7 +331,7 @@ def _first_pass_evidence(database: Path, names: list[str]):
 def plan_second_pass(names: list[str], missing: list[str], locations: dict[str, int], raw: dict, cap: int,
                      have_model: bool, budget_s: float) -> SecondPass:
     """Which images to re-extract and how (pure: from the first pass's counts)."""
-    registered = [n for n in names if n not in set(missing)]
+    registered_set = set(names) - set(missing)
     partners: dict[str, list[tuple[int, str]]] = {n: [] for n in names}
     for (a, b), count in raw.items():
         partners[a].append((count, b))
@@ -345,19 +345,19 @@ def plan_second_pass(names: list[str], missing: list[str], locations: dict[str, 
         return SecondPass([], [], [], [], budget_s, skipped=(
             f"skipped: none of the {len(missing)} image(s) that did not register has {MIN_RAW_MATCHES} raw "
             f"matches with any other image (at most {best}); more features would not connect them"))
-    registered_set = set(registered)
     neighbours: set[str] = set()
     for m in tried:
         ranked = sorted(((c, n) for c, n in partners[m] if n in registered_set and c >= MIN_RAW_MATCHES),
                         key=lambda t: (-t[0], t[1]))
         neighbours.update(n for _, n in ranked[:NEIGHBOURS_PER_IMAGE])
-    redo = sorted(set(tried) | neighbours, key=names.index)
+    order = {n: i for i, n in enumerate(names)}
+    redo = sorted(set(tried) | neighbours, key=order.__getitem__)
     # A cap below COLMAP's limited an image when it has about as many locations as the cap (orientations
     # share a location). The others already had all that SIFT finds at those settings: they get a lower
     # threshold instead.
     more = [n for n in redo if locations[n] >= 0.95 * cap and cap < SECOND_PASS_FEATURES]
-    permissive = [n for n in redo if n not in set(more)]
-    return SecondPass(tried, sorted(neighbours, key=names.index), more, permissive, budget_s)
+    permissive = [n for n in redo if n not in more]
+    return SecondPass(tried, sorted(neighbours, key=order.__getitem__), more, permissive, budget_s)
 
 
 def second_pass(cfg: SfmOptions, names: list[str], missing: list[str], feature_dir: Path, database: Path,
