@@ -17,7 +17,8 @@ Definitions (SPEC §6): PSNR on images in [0, 1], capped at ``PSNR_CAP`` dB (an 
 its reference, scores the cap, so that metrics.json stays plain JSON); SSIM with an 11×11 Gaussian window,
 σ = 1.5 (`pipelines.losses.ssim`, equal to skimage's); LPIPS AlexNet v0.1 (`pipelines.metrics.lpips`).
 ΔPSNR = max − min of the test views' PSNR, with their std. Colour variance of the clean render Ĵ at each
-SfM anchor's pixel across the views that observe it (anchors in ≥ ``min_views`` registered views, every
+held-out SfM anchor's pixel across the views that observe it (every 5th track by point id,
+`Dataset.anchors("held_out")`, which no loss reads; anchors in ≥ ``min_views`` registered views, every
 view, train and test), averaged over RGB and anchors; depth variance of the anchors' pixel depths
 back-projected to 3-D, the mean squared distance from their centroid over scene-scale² (scene-scale =
 the camera centres' radius around their mean). "At x's pixel" is the pixel that contains the track
@@ -105,7 +106,9 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
 
     device = model.device
     test = list(dataset.split("test") if test_indices is None else test_indices)
-    tracks = [t for t in dataset.tracks if len(t.view_indices) >= min_views]
+    # the held-out anchors only (SPEC §6): no loss of any model has read them
+    tracks = [dataset.tracks[k] for k in dataset.anchors("held_out")
+              if len(dataset.tracks[k].view_indices) >= min_views]
     width = max((len(t.view_indices) for t in tracks), default=0)
     clean_at = torch.zeros(len(tracks), width, 3, dtype=torch.float64)
     points = torch.zeros(len(tracks), width, 3, dtype=torch.float64)

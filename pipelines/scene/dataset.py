@@ -18,6 +18,9 @@ from ..io.images import read_image
 from . import colmap as colmap_io
 
 TEST_EVERY = 8  # every 8th image, sorted by name (0, 8, 16, ...), is held out for testing
+# every 5th SfM track, in the order of the point ids (0, 5, 10, ... of that order), is a held-out anchor
+# (SPEC §6): no loss reads it, and the consistency metrics read only those
+HELD_OUT_ANCHOR_EVERY = 5
 # Decoded photos kept in memory per process (as 8-bit pixels, a quarter of their float size); beyond this
 # the least recently used are decoded again when next needed. 4 GiB holds ~700 1920×1080 photos.
 DEFAULT_IMAGE_CACHE_MB = 4096
@@ -36,6 +39,7 @@ class Track:
     rgb: np.ndarray  # [3] in [0, 1]
     view_indices: np.ndarray  # [L] indices into Dataset.views
     pixels: np.ndarray  # [L, 2] COLMAP pixel coordinates (x, y), (0, 0) = corner of the top-left pixel
+    id: int = -1  # the SfM point's id (COLMAP's point3D_id); Dataset.tracks is sorted by it
 
 
 @dataclass
@@ -64,6 +68,17 @@ class Dataset:
         if which == "all":
             return list(range(len(self.views)))
         raise ValueError(f"unknown split {which!r}")
+
+    def anchors(self, which: str) -> list[int]:
+        """Indices into ``tracks`` of the 'train' anchors (the ones a loss may read), the 'held_out' ones
+        (every HELD_OUT_ANCHOR_EVERY-th track by point id, for the consistency metrics only) or 'all'."""
+        if which == "all":
+            return list(range(len(self.tracks)))
+        if which not in ("train", "held_out"):
+            raise ValueError(f"unknown anchor set {which!r}")
+        order = sorted(range(len(self.tracks)), key=lambda k: self.tracks[k].id)
+        held = {k for rank, k in enumerate(order) if rank % HELD_OUT_ANCHOR_EVERY == 0}
+        return sorted(held) if which == "held_out" else [k for k in range(len(self.tracks)) if k not in held]
 
     def depth_range(self, indices: list[int]) -> tuple[float, float]:
         """One colour range for the depth maps of views ``indices``: the 2nd-98th percentile of the SfM
@@ -163,21 +178,29 @@ def load_dataset(root: Path, downscale: int = 1, load_images: bool = True,
         images = LazyImages(paths, list(views), downscale, int(image_cache_mb * 2**20))
     if downscale > 1:
         views = [_scaled(v, downscale) for v in views]
-    tracks = []
-    for point in rec.points3D.values():
-        elements = [(el.image_id, el.point2D_idx) for el in point.track.elements]
-        idx, pix = [], []
-        for image_id, p2d in elements:
-            if image_id in index_of_image:
-                idx.append(index_of_image[image_id])
-                pix.append(np.asarray(rec.images[image_id].points2D[p2d].xy, dtype=np.float64) / downscale)
-        if idx:
-            tracks.append(Track(np.asarray(point.xyz, np.float64), np.asarray(point.color, np.float64) / 255.0,
-                                np.asarray(idx, np.int64), np.asarray(pix, np.float64)))
+    tracks = read_tracks(rec, index_of_image, downscale)
     centers = np.array([v.center for v in views])
     norm = colmap_io.scene_normalization(centers)
     return Dataset(root=root, views=views, images=images, tracks=tracks,
                    scene_center=np.asarray(norm["center"]), scene_radius=float(norm["radius"]), scale=downscale)
+
+
+def read_tracks(rec, index_of_image: dict[int, int], downscale: int = 1) -> list[Track]:
+    """The SfM points of a COLMAP reconstruction as tracks, in the order of their point ids; a track keeps
+    the elements whose image is in ``index_of_image`` (image id -> view index), pixels divided by
+    ``downscale``, and a point with none of them is left out."""
+    tracks = []
+    for point_id in sorted(rec.points3D):
+        point = rec.points3D[point_id]
+        idx, pix = [], []
+        for el in point.track.elements:
+            if el.image_id in index_of_image:
+                idx.append(index_of_image[el.image_id])
+                pix.append(np.asarray(rec.images[el.image_id].points2D[el.point2D_idx].xy, np.float64) / downscale)
+        if idx:
+            tracks.append(Track(np.asarray(point.xyz, np.float64), np.asarray(point.color, np.float64) / 255.0,
+                                np.asarray(idx, np.int64), np.asarray(pix, np.float64), int(point_id)))
+    return tracks
 
 
 def _check_header(path: Path, view: colmap_io.View) -> None:
