@@ -1,4 +1,4 @@
-"""The consistency terms (SPEC §3: L_HL, L_MF, L_FR) and metrics (SPEC §6) against values worked out by hand."""
+"""The consistency terms (SPEC §3: L_HL in the paper's literal form, L_MF, L_FR) and metrics (SPEC §6) against values worked out by hand."""
 
 import math
 
@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch.autograd import gradcheck
 
-from pipelines.losses import (band_energy, fft_split, frequency_loss, frequency_masks, haze_line_loss,
+from pipelines.losses import (band_energy, fft_split, frequency_loss, frequency_masks, haze_line_loss_paper,
                               microflake_consistency)
 from pipelines.losses.frequency import radial_frequency
 from pipelines.metrics import backproject, color_variance, delta_psnr, depth_variance
@@ -48,7 +48,7 @@ def _haze_scene(seed: int = 0, anchors: int = 30, views: int = 6):
 
 
 def _haze_reference(observed, clean, transmission, backscatter, valid) -> float:
-    """SPEC's L_HL by explicit loops over anchors and views."""
+    """The paper's L_HL by explicit loops over anchors and views."""
     per_anchor = []
     for a in range(valid.shape[0]):
         views = [v for v in range(valid.shape[1]) if valid[a, v]]
@@ -62,10 +62,10 @@ def _haze_reference(observed, clean, transmission, backscatter, valid) -> float:
 
 def test_haze_lines_zero_on_haze_lines_and_offset_gives_its_norm():
     observed, clean, transmission, backscatter, valid, _ = _haze_scene()
-    loss = haze_line_loss(observed, clean, transmission, backscatter, valid)
+    loss = haze_line_loss_paper(observed, clean, transmission, backscatter, valid)
     assert abs(float(loss)) < 1e-12
     offset = torch.tensor([0.03, -0.02, 0.05], dtype=F64)
-    shifted = haze_line_loss(observed + offset, clean, transmission, backscatter, valid)
+    shifted = haze_line_loss_paper(observed + offset, clean, transmission, backscatter, valid)
     # clean averages to J in every anchor, so every residual is exactly δ
     assert float(shifted) == pytest.approx(0.03**2 + 0.02**2 + 0.05**2, abs=1e-14)
 
@@ -74,7 +74,7 @@ def test_haze_lines_fog_form_matches_spec_loop():
     observed, clean, transmission, backscatter, valid, airlight = _haze_scene(seed=1)
     gen = torch.Generator().manual_seed(5)
     observed = observed + 0.05 * torch.randn(observed.shape, generator=gen, dtype=F64)
-    got = float(haze_line_loss(observed, clean, transmission, backscatter, valid))
+    got = float(haze_line_loss_paper(observed, clean, transmission, backscatter, valid))
     # SPEC's own form I − A − α (J − A) with S = (1 − α) A is the same residual
     spec_residual_sum, used = 0.0, 0
     for a in range(valid.shape[0]):
@@ -96,7 +96,7 @@ def test_haze_lines_hand_computed():
     observed = torch.tensor([[[0.3, 0.4, 0.5], [0.3, 0.5, 0.8]]], dtype=F64)
     valid = torch.ones(1, 2, dtype=torch.bool)
     # r1 = (.3,.4,.5) − .5 (.3,.5,.7) − .1 = (.05,.05,.05) -> .0075; r2 = (.06, 0, .04) -> .0052
-    loss = haze_line_loss(observed, clean, transmission, backscatter, valid)
+    loss = haze_line_loss_paper(observed, clean, transmission, backscatter, valid)
     assert float(loss) == pytest.approx((0.0075 + 0.0052) / 2, abs=1e-15)
     # add an anchor seen once (residual (.1, 0, 0) -> .01) and one seen nowhere (not counted)
     clean2 = torch.cat([clean, torch.tensor([[[0.5] * 3, [9.0] * 3]], dtype=F64),
@@ -106,7 +106,7 @@ def test_haze_lines_hand_computed():
     obs2 = torch.cat([observed, torch.tensor([[[0.6, 0.5, 0.5], [-4.0] * 3]], dtype=F64),
                       torch.full((1, 2, 3), 3.0, dtype=F64)])
     valid2 = torch.tensor([[True, True], [True, False], [False, False]])
-    loss2 = haze_line_loss(obs2, clean2, trans2, back2, valid2)
+    loss2 = haze_line_loss_paper(obs2, clean2, trans2, back2, valid2)
     assert float(loss2) == pytest.approx(((0.0075 + 0.0052) / 2 + 0.01) / 2, abs=1e-15)
 
 
@@ -116,8 +116,8 @@ def test_haze_lines_ignore_garbage_in_invalid_entries():
     inputs = [observed, clean, transmission, backscatter]
     clean_inputs = [t.clone().requires_grad_(True) for t in inputs]
     junk_inputs = [_garbage(t, valid).requires_grad_(True) for t in inputs]
-    loss = haze_line_loss(*clean_inputs, valid)
-    junk_loss = haze_line_loss(*junk_inputs, valid)
+    loss = haze_line_loss_paper(*clean_inputs, valid)
+    junk_loss = haze_line_loss_paper(*junk_inputs, valid)
     assert float(junk_loss.detach()) == pytest.approx(float(loss.detach()), rel=1e-13)
     assert float(loss.detach()) > 1e-4
     loss.backward()
@@ -137,21 +137,21 @@ def test_haze_lines_gradcheck():
     clean = torch.rand(anchors, views, 3, generator=gen, dtype=F64, requires_grad=True)
     transmission = torch.rand(anchors, views, 3, generator=gen, dtype=F64, requires_grad=True)
     backscatter = torch.rand(anchors, views, 3, generator=gen, dtype=F64, requires_grad=True)
-    assert gradcheck(lambda c, t, b: haze_line_loss(observed, c, t, b, valid),
+    assert gradcheck(lambda c, t, b: haze_line_loss_paper(observed, c, t, b, valid),
                      (clean, transmission, backscatter), eps=1e-6, atol=1e-8)
 
 
 def test_haze_lines_without_anchor_is_connected_zero_and_rejects_bad_shapes():
     clean = torch.rand(3, 2, 3, requires_grad=True)
     valid = torch.zeros(3, 2, dtype=torch.bool)
-    loss = haze_line_loss(torch.rand(3, 2, 3), clean, torch.rand(3, 2, 3), torch.rand(3, 2, 3), valid)
+    loss = haze_line_loss_paper(torch.rand(3, 2, 3), clean, torch.rand(3, 2, 3), torch.rand(3, 2, 3), valid)
     assert float(loss.detach()) == 0.0
     loss.backward()
     assert clean.grad is not None and float(clean.grad.abs().sum()) == 0.0
     with pytest.raises(ValueError):
-        haze_line_loss(torch.rand(3, 2, 3), clean, torch.rand(3, 2, 3), torch.rand(3, 3, 3), valid)
+        haze_line_loss_paper(torch.rand(3, 2, 3), clean, torch.rand(3, 2, 3), torch.rand(3, 3, 3), valid)
     with pytest.raises(ValueError):
-        haze_line_loss(torch.rand(3, 2, 3), clean, torch.rand(3, 2, 3), torch.rand(3, 2, 3), valid.float())
+        haze_line_loss_paper(torch.rand(3, 2, 3), clean, torch.rand(3, 2, 3), torch.rand(3, 2, 3), valid.float())
 
 
 # ---------------------------------------------------------------------------------------------- microflakes

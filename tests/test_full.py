@@ -1,4 +1,4 @@
-"""`train --model full` (issue #8): the three consistency terms in the shared loop, their ablations, the
+"""`train --model full` (issue #8): the consistency terms in the shared loop, their ablations, the
 caches they keep between steps, early stopping and the medium's bf16 path. The terms' maths is tested
 against hand-worked values in test_consistency_terms.py; here, on a small synthetic foggy scene with
 exact SfM tracks, what the training loop does with them."""
@@ -74,23 +74,27 @@ def test_full_logs_every_term_and_the_ablations_remove_exactly_one(tracked_fog, 
     full = run(_cfg(work, max_steps=12))
     manifest = json.loads((full / "manifest.json").read_text())
     terms = manifest["config"]["model_options"]
-    assert (terms["lambda_hl"], terms["lambda_mf"], terms["lambda_fr"]) == (1.0, 0.5, 0.1)
+    assert (terms["lambda_hl"], terms["lambda_mf"], terms["lambda_fr"], terms["lambda_mv"]) == (1.0, 0.5, 0.1, 0.1)
+    assert terms["hl_form"] == "least-squares" and terms["appearance"] == "none"
     rows = _rows(full)
     for row in rows:
-        for name in ("loss_hl", "loss_mf", "loss_fr", "loss_photo", "loss_medium_tv"):
+        for name in ("loss_hl", "loss_mf", "loss_fr", "loss_mv", "loss_photo", "loss_medium_tv"):
             assert np.isfinite(row[name]) and row[name] >= 0, (name, row)
     assert any(row["loss_hl"] > 1e-4 for row in rows) and any(row["loss_fr"] > 1e-6 for row in rows)
+    assert any(row["loss_mv"] > 1e-6 for row in rows)
     # the logged loss is photo + Σ λ·term (TV included): the terms really enter it
     last = rows[-1]
     expected = last["loss_photo"] + 1e-3 * last["loss_medium_tv"] + last["loss_hl"] + 0.5 * last["loss_mf"] \
-        + 0.1 * last["loss_fr"]
+        + 0.1 * last["loss_fr"] + 0.1 * last["loss_mv"]
     assert abs(last["loss"] - expected) < 1e-5 * max(1.0, expected)
     base = _cfg(work, max_steps=12).model_options
-    for flag, gone in (("haze_lines", "loss_hl"), ("microflake", "loss_mf"), ("frequency", "loss_fr")):
+    names = {"loss_hl", "loss_mf", "loss_fr", "loss_mv"}
+    for flag, gone in (("haze_lines", "loss_hl"), ("microflake", "loss_mf"), ("frequency", "loss_fr"),
+                       ("multiview", "loss_mv")):
         run_dir = run(_cfg(work, max_steps=12, run_name=f"no-{gone}", model_options=replace(base, **{flag: False})))
         for row in _rows(run_dir):
             assert gone not in row
-            assert {"loss_hl", "loss_mf", "loss_fr"} - {gone} <= set(row)
+            assert names - {gone} <= set(row)
 
 
 def test_full_with_all_lambdas_zero_is_hybrid_bit_for_bit(tracked_fog, tmp_path):
@@ -100,36 +104,45 @@ def test_full_with_all_lambdas_zero_is_hybrid_bit_for_bit(tracked_fog, tmp_path)
 
     work = _copy(tracked_fog, tmp_path)
     hybrid = run(_cfg(work, model="hybrid", max_steps=20))
-    zero = replace(_cfg(work).model_options, lambda_hl=0.0, lambda_mf=0.0, lambda_fr=0.0)
+    zero = replace(_cfg(work).model_options, lambda_hl=0.0, lambda_mf=0.0, lambda_fr=0.0, lambda_mv=0.0)
     full = run(_cfg(work, model_options=zero, max_steps=20))
     _assert_same_model(_final(hybrid), _final(full))
     rows_h, rows_f = _rows(hybrid), _rows(full)
     assert [r["loss"] for r in rows_h] == [r["loss"] for r in rows_f]
-    assert all(r["loss_hl"] > 0 for r in rows_f[1:])  # computed and logged, weighted by zero
+    assert all(r["loss_hl"] > 0 and r["loss_mv"] > 0 for r in rows_f[1:])  # computed and logged, weighted by 0
     # and the terms at their defaults do change the result
     other = run(_cfg(work, run_name="full-default", max_steps=20))
     assert not torch.equal(_final(other)["gaussians"]["sh_dc"], _final(hybrid)["gaussians"]["sh_dc"])
 
 
 def test_full_nan_stop_then_resume_equals_uninterrupted(tracked_fog, tmp_path):
-    """The anchor and depth caches and the terms' generator are in the checkpoint."""
+    """The anchor and depth caches, the terms' generator and the per-view appearance (``--appearance
+    affine``, whose colour maps and their Adam moments) are in the checkpoint."""
+    from dataclasses import replace
+
     from pipelines.train import run
 
     work = _copy(tracked_fog, tmp_path)
+    options = replace(_cfg(work).model_options, appearance="affine")
     with pytest.raises(UserError, match=r"non-finite loss at step 25"):
-        run(_cfg(work, fail_at_step=25))
-    run(_cfg(work, resume=True))
-    reference = run(_cfg(work, run_name="ref"))
+        run(_cfg(work, fail_at_step=25, model_options=options))
+    run(_cfg(work, resume=True, model_options=options))
+    reference = run(_cfg(work, run_name="ref", model_options=options))
     _assert_same_model(_final(reference), _final(work / "train" / "full"))
     strip = lambda p: [{k: v for k, v in r.items() if k != "elapsed_s"} for r in _rows(p)]
     assert strip(reference) == strip(work / "train" / "full")
     saved = _final(reference)["consistency"]
     assert bool((saved["anchors"]["values"][:, 12] > 0).any()) and bool(saved["depths"]["cached"].any())
+    affine = _final(reference)["appearance"]["affine"]  # [V, 3, 4], moved off the identity by training
+    eye = torch.cat([torch.eye(3), torch.zeros(3, 1)], dim=1)
+    assert affine.shape[1:] == (3, 4) and float((affine - eye).abs().max()) > 1e-4
+    torch.testing.assert_close(_final(work / "train" / "full")["appearance"]["affine"], affine, rtol=0, atol=0)
 
 
 def test_haze_line_batch_uses_the_render_for_its_view_and_the_cache_for_the_others(tracked_fog):
     """Gradients of L_HL reach the rendered clean image only at this view's anchor pixels; entries of
-    views not rendered yet are left out, and after a render the view's entries are cached."""
+    views not rendered yet are left out (an anchor needs two views), and after a render the view's entries
+    are cached."""
     from pipelines.io.ply import read_gaussian_ply
     from pipelines.model.registry import SPECS
     from pipelines.scene.dataset import load_dataset
@@ -152,9 +165,13 @@ def test_haze_line_batch_uses_the_render_for_its_view_and_the_cache_for_the_othe
 
         render = replace(render, clean=clean)
         value = model._haze_lines(render, view)
-        assert float(value.detach()) > 0
         value.backward()
         touched = clean.grad.abs().sum(-1) > 0
+        if view == first:  # no other view cached yet: every anchor has one view, no shared colour to fit
+            assert float(value.detach()) == 0.0 and not bool(touched.any())
+            assert bool(anchors.cached[anchors.by_view[view]].all())
+            continue
+        assert float(value.detach()) > 0
         pixels = anchors.pixels[anchors.by_view[view]]
         allowed = torch.zeros_like(touched)
         for x, y in pixels.tolist():  # the 2×2 bilinear footprint of each anchor
@@ -262,3 +279,41 @@ def test_cli_full_ablation_flags_and_refusals(tracked_fog, tmp_path):
     bad = subprocess.run([*base, "--model", "full", "--run", "neg", "--lambda-fr", "-1"], env=_env(),
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "--lambda-fr must be ≥ 0" in bad.stderr
+
+
+def test_terms_read_only_training_anchors_and_eval_only_held_out_ones(tracked_fog):
+    """The terms' anchor table holds no held-out track (SPEC §6), and eval's colour and depth variances do
+    not change when every training anchor is moved, but do when the held-out ones are."""
+    from types import SimpleNamespace
+
+    from pipelines.evaluate import score_run
+    from pipelines.model.full import _Anchors
+    from pipelines.scene.dataset import load_dataset
+
+    dataset = load_dataset(tracked_fog / "calibrate")
+    anchors = _Anchors(dataset, dataset.split("train"), torch.device("cpu"))
+    held = set(dataset.anchors("held_out"))
+    assert len(held) > 20 and anchors.tracks and not held & set(anchors.tracks)
+
+    class Ramp:  # a clean image and a depth that both change across the image
+        device = torch.device("cpu")
+
+        def render(self, camera, **_):
+            h, w = int(camera.height), int(camera.width)
+            y, x = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+            clean = torch.stack([x / w, y / h, (x + y) / (w + h)], dim=-1).float()
+            return SimpleNamespace(rgb=clean, clean=clean, depth=(1 + x / w)[..., None].float())
+
+    def scores():
+        return score_run(Ramp(), dataset, sh_degree=0, test_indices=[]).metrics
+
+    before = scores()
+    assert before["anchors"] == sum(len(dataset.tracks[k].view_indices) >= 3 for k in held)
+    for k in dataset.anchors("train"):  # every training anchor seen elsewhere in its views
+        dataset.tracks[k].pixels = dataset.tracks[k].pixels[::-1].copy()
+    after_train = scores()
+    assert (after_train["color_var"], after_train["depth_var"]) == (before["color_var"], before["depth_var"])
+    for k in held:
+        dataset.tracks[k].pixels = dataset.tracks[k].pixels[::-1].copy()
+    after_held = scores()
+    assert after_held["color_var"] != before["color_var"] and after_held["depth_var"] != before["depth_var"]

@@ -1,19 +1,21 @@
-"""`--model full` (the method, SPEC §3-4): `hybrid` plus the three consistency terms.
+"""`--model full` (the method, SPEC §3-4): `hybrid` plus the consistency terms.
 
-    L = L_photo + λ_HL L_HL + λ_MF L_MF + λ_FR L_FR   (+ the medium's TV prior, as in `hybrid`)
+    L = L_photo + λ_HL L_HL + λ_MF L_MF + λ_FR L_FR + λ_MV L_MV   (+ the medium's TV prior, as in `hybrid`)
 
 The terms themselves are pure functions in `pipelines.losses`; this module gathers the tensors they need
 from one training render and keeps what the other views contribute.
 
-- L_HL (`losses.hazelines.haze_line_loss`). Anchors are the SfM points seen by ≥ 2 *training* views
-  (held-out test and validation photos never enter a loss), at the exact pixel of each track element.
-  Each step's batch is the rendered view's anchors (at most ``hl_batch``, drawn at random): for the
-  rendered view, Ĵ_v is bilinearly read from the render and τ_v, S_v from this view's medium evaluation
-  (so both carry gradients); **the views of the anchor that were not rendered this step use the values
-  cached from their own last render** (detached; entries of views not rendered yet are left out). The
-  cache is refreshed for every anchor of the rendered view after the term is built. J(x) is the mean over
-  the anchor's views, so the rendered view's clean colour is pulled toward what the other views see
-  through their own medium.
+- Anchors are the SfM points seen by ≥ 2 *training* views (held-out test and validation photos never enter
+  a loss), at the exact pixel of each track element, less the held-out anchors of SPEC §6 (every 5th track
+  by point id, `Dataset.anchors`), which only the consistency metrics read.
+- L_HL (`losses.hazelines.haze_line_loss`; ``--hl-form paper``: `haze_line_loss_paper`). Each step's batch
+  is the rendered view's anchors (at most ``hl_batch``, drawn at random): for the rendered view, Ĵ_v is
+  bilinearly read from the render and τ_v, S_v from this view's medium evaluation (so both carry
+  gradients); **the views of the anchor that were not rendered this step use the values cached from their
+  own last render** (detached; entries of views not rendered yet are left out). The cache is refreshed for
+  every anchor of the rendered view after the term is built. The shared colour is the least-squares point
+  J* of the anchor's haze lines (the paper's form: the mean of the views' Ĵ); the rendered view's medium is
+  moved so that J* explains its photo, and its clean render is pulled onto J*.
 - L_MF (`losses.microflake.microflake_consistency`). ``mf_points`` points per step, each at a random
   fraction of the rendered depth D along a random hit pixel of the rendered view (so in front of its
   surface). Another training view counts if the point projects into it in front of its surface, tested
@@ -21,10 +23,12 @@ from one training render and keeps what the other views contribute.
   on the long side; pixels that hit nothing count as infinitely deep). Points seen so in ≥ 2 views give
   the variance over those views of L_s(x, ω_o,v) = ρ (L_amb + E f_p(ω_l → ω_o,v | S)).
 - L_FR (`losses.frequency.frequency_loss`) on Î_surf and Î_vol of the render.
+- L_MV (`losses.depth.anchor_depth_loss`): the rendered depth at every anchor pixel of the rendered view
+  against the anchor's depth in that view, a Huber penalty on the relative error.
 
 The training render adds [τc, c] to hybrid's [c', τ̄] channels, so C is computed exactly as in `hybrid`:
-with all three λ = 0 a `full` run is `hybrid` bit for bit. The caches and the term sampler's generator
-are in the checkpoint, so a resumed run continues exactly.
+with every λ = 0 a `full` run is `hybrid` bit for bit. The caches and the term sampler's generator are in
+the checkpoint, so a resumed run continues exactly.
 """
 
 from __future__ import annotations
@@ -36,7 +40,8 @@ import torch
 from torch import Tensor
 
 from ..losses.frequency import frequency_loss
-from ..losses.hazelines import haze_line_loss
+from ..losses.depth import anchor_depth_loss
+from ..losses.hazelines import haze_line_loss, haze_line_loss_paper
 from ..losses.microflake import microflake_consistency
 from ..metrics.consistency import backproject
 from ..raster import Camera
@@ -46,10 +51,12 @@ from .base import ModelSpec, Render, option
 from .hybrid import HybridModel, HybridOptions, build_hybrid
 from .medium import MediumPoint
 
+HL_FORMS = ("least-squares", "paper")
+
 @dataclass(frozen=True)
 class FullOptions(HybridOptions):
-    """`hybrid`'s medium options, and the three terms of `full` and how each step samples them (all recorded
-    in the train manifest)."""
+    """`hybrid`'s options, and the terms of `full` and how each step samples them (all recorded in the train
+    manifest)."""
 
     haze_lines: bool = option(True, "--no-hl", "Without the haze-lines colour consistency (ablation).",
                               sets=False)  # off: not computed, not logged
@@ -59,6 +66,13 @@ class FullOptions(HybridOptions):
     lambda_hl: float = option(1.0, "--lambda-hl", "Weight of L_HL.")  # SPEC §3
     lambda_mf: float = option(0.5, "--lambda-mf", "Weight of L_MF.")
     lambda_fr: float = option(0.1, "--lambda-fr", "Weight of L_FR.")
+    multiview: bool = option(True, "--no-mv", "Without the multi-view depth consistency at the anchors "
+                             "(ablation).", sets=False)
+    lambda_mv: float = option(0.1, "--lambda-mv", "Weight of L_MV.")
+    hl_form: str = option("least-squares", "--hl-form", "L_HL as SPEC §3 gives it (the least-squares shared "
+                          "colour J* and a pull of each view's clean render onto it), or the paper's literal "
+                          "form (the mean clean colour, haze-line residual only).",
+                          choices=HL_FORMS)
     hl_batch: int = option(128, "--hl-batch", "Haze-line anchors of the rendered view per step.")
     mf_points: int = option(128, "--mf-points", "Medium points per step for L_MF.")
     fr_cutoff: float = option(0.05, "--fr-cutoff", "L_FR's radial cutoff, cycles per pixel.")
@@ -66,7 +80,9 @@ class FullOptions(HybridOptions):
 
     def check(self) -> None:
         super().check()
-        for name in ("lambda_hl", "lambda_mf", "lambda_fr"):
+        if self.hl_form not in HL_FORMS:
+            raise ValueError(f"--hl-form must be one of {', '.join(HL_FORMS)}, got {self.hl_form!r}")
+        for name in ("lambda_hl", "lambda_mf", "lambda_fr", "lambda_mv"):
             if getattr(self, name) < 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be ≥ 0, got {getattr(self, name)}")
         for name in ("hl_batch", "mf_points", "depth_cache_px"):
@@ -77,20 +93,24 @@ class FullOptions(HybridOptions):
 
     @property
     def enabled(self) -> dict[str, bool]:
-        return {"hl": self.haze_lines, "mf": self.microflake, "fr": self.frequency}
+        return {"hl": self.haze_lines, "mf": self.microflake, "fr": self.frequency, "mv": self.multiview}
 
 
 class _Anchors:
-    """SfM track elements of the training views, with the cache of each element's last render."""
+    """SfM track elements of the training views at the training anchors (every track but the held-out ones),
+    with the cache of each element's last render."""
 
     def __init__(self, dataset, train_views: list[int], device: torch.device):
         train = set(int(v) for v in train_views)
         xyz, track_of, view_of, pixels = [], [], [], []
-        for track in dataset.tracks:
+        self.tracks = []  # the dataset's track index of each anchor
+        for index in dataset.anchors("train"):  # the held-out anchors (SPEC §6) never enter a loss
+            track = dataset.tracks[index]
             keep = [k for k, v in enumerate(track.view_indices) if int(v) in train]
             if len(keep) < 2:
                 continue
             t = len(xyz)
+            self.tracks.append(int(index))
             xyz.append(np.asarray(track.xyz, np.float64))
             for k in keep:
                 track_of.append(t)
@@ -115,6 +135,13 @@ class _Anchors:
         # ([e, L] element ids) and which entry of each row is the view's own element
         self.taps = {v: bilinear_taps(self.pixels[e], dataset.views[v].height, dataset.views[v].width)
                      for v, e in self.by_view.items()}
+        # each element's view-space depth z_v(x) (L_MV's target), fixed
+        self.depth = torch.zeros(n, dtype=torch.float32, device=device)
+        for v, e in self.by_view.items():
+            if len(e):
+                m = torch.tensor(np.asarray(dataset.views[v].cam_from_world, np.float64)[2], dtype=torch.float32,
+                                 device=device)
+                self.depth[e] = self.xyz[self.track[e]] @ m[:3] + m[3]
         self.rows = {v: table[self.track[e]] for v, e in self.by_view.items()}
         self.own = {v: self.rows[v] == e[:, None] for v, e in self.by_view.items()}
         observed = torch.zeros(n, 3, dtype=torch.float32, device=device)  # I_v(x), read once from the photos
@@ -199,7 +226,8 @@ class FullModel(HybridModel):
         device = self.medium.params["grid"].device
         cfg = self.consistency
         self.cameras = {int(v): camera_from_view(dataset.views[v], device) for v in train_views}
-        if cfg.haze_lines:
+        super().attach(dataset, train_views)  # the per-view appearance, with --appearance affine
+        if cfg.haze_lines or cfg.multiview:
             self.anchors = _Anchors(dataset, train_views, device)
         if cfg.microflake:
             self.depths = _DepthCache(dataset, train_views, cfg.depth_cache_px, device)
@@ -244,7 +272,7 @@ class FullModel(HybridModel):
     def regularizers(self, render: Render, view: int) -> dict[str, tuple[float, Tensor]]:
         terms = super().regularizers(render, view)
         cfg = self.consistency
-        if (cfg.haze_lines or cfg.microflake) and view not in self.cameras:
+        if (cfg.haze_lines or cfg.microflake or cfg.multiview) and view not in self.cameras:
             raise RuntimeError(f"view {view} is not a training view of this model (attach() first)")
         if cfg.haze_lines:
             terms["hl"] = (cfg.lambda_hl, self._haze_lines(render, view))
@@ -252,6 +280,8 @@ class FullModel(HybridModel):
             terms["mf"] = (cfg.lambda_mf, self._microflake(render, view))
         if cfg.frequency:
             terms["fr"] = (cfg.lambda_fr, frequency_loss(render.surface, render.medium, cfg.fr_cutoff))
+        if cfg.multiview:
+            terms["mv"] = (cfg.lambda_mv, self._multiview(render, view))
         return terms
 
     def _haze_lines(self, render: Render, view: int) -> Tensor:
@@ -277,7 +307,8 @@ class FullModel(HybridModel):
         stored = a.values.index_select(0, rows.clamp_min(0).flatten()).view(b, width, 13)
         valid = (rows >= 0) & ((stored[..., 12] > 0) | current)
         merged = torch.where(current[..., None], now[batch][:, None, :], stored[..., 3:12])
-        loss = haze_line_loss(stored[..., 0:3], merged[..., 0:3], merged[..., 3:6], merged[..., 6:9], valid)
+        form = haze_line_loss if self.consistency.hl_form == "least-squares" else haze_line_loss_paper
+        loss = form(stored[..., 0:3], merged[..., 0:3], merged[..., 3:6], merged[..., 6:9], valid)
         # refresh the cache after the term is built (the gather above copied what it read)
         fresh = now.detach()
 
@@ -287,6 +318,13 @@ class FullModel(HybridModel):
 
         self._write(write)
         return loss
+
+    def _multiview(self, render: Render, view: int) -> Tensor:
+        a = self.anchors
+        elems = a.by_view.get(view)
+        if elems is None or len(elems) == 0:
+            return render.depth.sum() * 0
+        return anchor_depth_loss(render.depth, a.pixels[elems], a.depth[elems])
 
     def _microflake(self, render: Render, view: int) -> Tensor:
         cache, camera = self.depths, self.cameras[view]
