@@ -75,6 +75,9 @@ class Model(Protocol):
     def param_groups(self) -> list[dict[str, Any]]: ...
     # Called once before training with the views it trains on (models whose terms need the SfM tracks).
     def attach(self, dataset, train_views: list[int]) -> None: ...
+    # The image the photometric loss compares with training view ``view``'s photo (the render through that
+    # view's appearance, ``--appearance affine``; by default the render itself).
+    def photo(self, render: Render, view: int) -> Tensor: ...
     # The render of training view ``view`` -> extra loss terms by name, as (weight, unweighted value);
     # the loop adds weight · value and logs the value as loss_<name>.
     def regularizers(self, render: Render, view: int) -> dict[str, tuple[float, Tensor]]: ...
@@ -111,6 +114,9 @@ class ModelHooks:
 
     def train_rays(self, views: Tensor, pixels: Tensor) -> RayRender:
         raise NotImplementedError(f"model {getattr(self, 'name', '?')} renders whole views, not ray batches")
+
+    def photo(self, render, view: int) -> Tensor:
+        return render.rgb
 
     def regularizers(self, render, view: int) -> dict[str, tuple[float, Tensor]]:
         return {}

@@ -36,20 +36,21 @@ from ..io.ply import GaussianPly
 from ..losses.medium import total_variation
 from ..raster import Camera, rasterize
 from . import gaussians as G
-from .base import ModelOptions, ModelSpec, Render, option
+from .base import ModelSpec, Render, option
 from .gaussians import scene_extent
 from .medium import MediumField, MediumInit
 from .medium_init import initial_medium, up_direction
 from .medium_view import EVALUATIONS
-from .splat import GaussianSplatModel
+from .splat import GaussianSplatModel, SplatOptions
 
 
 FAR_MARGIN = 1.5  # the far bound is at least this many times the farthest seed point's distance
 
 
 @dataclass(frozen=True)
-class HybridOptions(ModelOptions):
-    """Options of the medium branch (all recorded in the train manifest)."""
+class HybridOptions(SplatOptions):
+    """Options of the medium branch, and the appearance every Gaussian model has (all recorded in the train
+    manifest)."""
 
     kind: str = option("fog", "--medium", "Medium: fog (SPEC §1-2) or water (SeaThru: separate direct and "
                        "back-scatter extinction).", choices=MEDIA)
@@ -94,6 +95,7 @@ class HybridOptions(ModelOptions):
                             "everywhere (bf16) or never.", choices=("auto", "bf16", "fp32"))
 
     def check(self) -> None:
+        super().check()
         if self.kind not in MEDIA:
             raise ValueError(f"--medium must be one of {', '.join(MEDIA)}, got {self.kind!r}")
         if self.evaluation not in EVALUATIONS:
@@ -131,7 +133,7 @@ class HybridModel(GaussianSplatModel):
 
     def __init__(self, params: dict[str, Tensor], extent: float, lrs, medium: MediumField, config: HybridOptions,
                  init: MediumInit, reach: float = 0.0):
-        super().__init__(params, extent, lrs, background=(0.0, 0.0, 0.0), learn_background=False)
+        super().__init__(params, extent, lrs, background=(0.0, 0.0, 0.0), learn_background=False, options=config)
         self.medium = medium
         self.config = config
         self.init = init
@@ -202,9 +204,10 @@ class HybridModel(GaussianSplatModel):
         return render
 
     def regularizers(self, render: Render, view: int) -> dict[str, tuple[float, Tensor]]:
-        if self.config.tv_weight == 0:
-            return {}
-        return {"medium_tv": (self.config.tv_weight, total_variation(self.medium.params["grid"]))}
+        terms = super().regularizers(render, view)  # the appearance's pull, with --appearance affine
+        if self.config.tv_weight:
+            terms["medium_tv"] = (self.config.tv_weight, total_variation(self.medium.params["grid"]))
+        return terms
 
     def param_groups(self) -> list[dict[str, Any]]:
         groups = super().param_groups()
@@ -264,7 +267,7 @@ class HybridModel(GaussianSplatModel):
                      "source": self.config.init},
             "units": "radiance in the units of the input images ([0, 1]); extinction per world unit",
         }
-        return {"medium.json": info}
+        return {**super().artifacts(), "medium.json": info}
 
     @torch.no_grad()
     def medium_grid(self, resolution: int) -> dict[str, np.ndarray]:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import torch
@@ -11,8 +11,30 @@ from torch import Tensor
 from ..io.ply import GaussianPly
 from ..raster import Camera, GaussianParams, rasterize
 from . import gaussians as G
-from .base import ModelHooks, ModelSpec, Render
+from .appearance import APPEARANCES, ViewAppearance
+from .base import ModelHooks, ModelOptions, ModelSpec, Render, option
 from .gaussians import GaussianLearningRates, scene_extent
+
+
+@dataclass(frozen=True)
+class SplatOptions(ModelOptions):
+    """What every Gaussian model has: the per-view appearance of SPEC §4 (recorded in the train manifest)."""
+
+    appearance: str = option("none", "--appearance", "Per-view appearance: none, or an affine colour map "
+                             "(3×3 and an offset) of each training view's render, for photos whose exposure "
+                             "or white balance changes.", choices=APPEARANCES)
+    appearance_lr: float = option(5e-3, "--appearance-lr", "Learning rate of the per-view colour maps, "
+                                  "decayed 10× over the run.")
+    appearance_pull: float = option(1e-2, "--appearance-pull", "Weight of the L2 pull of each colour map "
+                                    "toward the identity.")
+
+    def check(self) -> None:
+        if self.appearance not in APPEARANCES:
+            raise ValueError(f"--appearance must be one of {', '.join(APPEARANCES)}, got {self.appearance!r}")
+        if not self.appearance_lr > 0:
+            raise ValueError(f"--appearance-lr must be positive, got {self.appearance_lr}")
+        if self.appearance_pull < 0:
+            raise ValueError(f"--appearance-pull must be ≥ 0, got {self.appearance_pull}")
 
 
 class GaussianSplatModel(ModelHooks):
@@ -22,8 +44,12 @@ class GaussianSplatModel(ModelHooks):
     name = "3dgs"
 
     def __init__(self, params: dict[str, Tensor], extent: float, lrs: GaussianLearningRates,
-                 background: tuple[float, float, float] = (0.0, 0.0, 0.0), learn_background: bool = False):
+                 background: tuple[float, float, float] = (0.0, 0.0, 0.0), learn_background: bool = False,
+                 options: SplatOptions | None = None):
         G.check_params(params)
+        self.splat_options = options or SplatOptions()
+        self.appearance: ViewAppearance | None = None  # made by attach() with --appearance affine
+        self._view_names: dict[int, str] = {}
         self.gaussians = torch.nn.ParameterDict({k: torch.nn.Parameter(params[k].contiguous()) for k in G.PARAM_NAMES})
         self.extent = float(extent)
         self.lrs = lrs
@@ -39,7 +65,24 @@ class GaussianSplatModel(ModelHooks):
             self.gaussians[k] = torch.nn.Parameter(self.gaussians[k].detach().to(self.device).contiguous())
         self.background = torch.nn.Parameter(self.background.detach().to(self.device),
                                              requires_grad=self.learn_background)
+        if self.appearance is not None:
+            self.appearance.to(self.device)
         return self
+
+    def attach(self, dataset, train_views: list[int]) -> None:
+        if self.splat_options.appearance == "affine":
+            self.appearance = ViewAppearance(train_views, self.device)
+            self._view_names = {int(v): dataset.views[v].name for v in train_views}
+
+    def photo(self, render: Render, view: int) -> Tensor:
+        """The image compared with training view ``view``'s photo: the render through the view's colour map."""
+        return render.rgb if self.appearance is None else self.appearance.apply(render.rgb, view)
+
+    def regularizers(self, render: Render, view: int) -> dict[str, tuple[float, Tensor]]:
+        if self.appearance is None:
+            return {}
+        pull = self.appearance.pull(view)
+        return {} if pull is None else {"appearance": (self.splat_options.appearance_pull, pull)}
 
     @property
     def num_gaussians(self) -> int:
@@ -78,11 +121,18 @@ class GaussianSplatModel(ModelHooks):
         groups[0]["lr_final"] = lr.means_final * self.extent
         if self.learn_background:
             groups.append({"name": "background", "params": [self.background], "lr": lr.background})
+        if self.appearance is not None:
+            rate = self.splat_options.appearance_lr
+            groups.append({"name": "appearance", "params": list(self.appearance.params), "lr": rate,
+                           "lr_final": rate / 10})
         return groups
 
     def state_dict(self) -> dict[str, Any]:
-        return {"gaussians": {k: v.detach().clone() for k, v in self.gaussians.items()},
-                "background": self.background.detach().clone()}
+        state = {"gaussians": {k: v.detach().clone() for k, v in self.gaussians.items()},
+                 "background": self.background.detach().clone()}
+        if self.appearance is not None:  # --appearance none: the checkpoint is what it always was
+            state["appearance"] = self.appearance.state_dict()
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         params = state["gaussians"]
@@ -91,6 +141,20 @@ class GaussianSplatModel(ModelHooks):
             self.gaussians[k] = torch.nn.Parameter(params[k].to(self.device).clone().contiguous())
         self.background = torch.nn.Parameter(state["background"].to(self.device).clone(),
                                              requires_grad=self.learn_background)
+        saved = state.get("appearance")
+        if saved is not None:
+            if self.appearance is None:  # render / eval: built without attach(); test views use the identity
+                self.appearance = ViewAppearance(saved["views"], self.device)
+            self.appearance.load_state_dict(saved)
+
+    def artifacts(self) -> dict[str, dict[str, Any]]:
+        if self.appearance is None:
+            return {}
+        maps = {self._view_names.get(v, str(v)): {"matrix": m, "offset": b}
+                for v, (m, b) in self.appearance.matrices().items()}
+        return {"appearance.json": {"appearance": "affine", "definition": "C' = matrix @ C + offset, per training "
+                                    "view, applied to the rendered photo only (not the clean render)",
+                                    "views": maps}}
 
     def to_ply(self) -> GaussianPly:
         return G.params_to_ply(dict(self.gaussians.items()))
@@ -100,8 +164,8 @@ def build_3dgs(init: GaussianPly, dataset, cfg) -> GaussianSplatModel:
     """From the seed PLY: SH padded to degree ``cfg.max_sh_degree``; extent = 1.1 × camera radius (3DGS)."""
     params = G.params_from_ply(init, cfg.max_sh_degree)
     return GaussianSplatModel(params, scene_extent(dataset), cfg.learning_rates, tuple(cfg.background),
-                              cfg.learn_background)
+                              cfg.learn_background, options=cfg.model_options)
 
 
 SPEC = ModelSpec(name="3dgs", summary="3D Gaussian splatting in clear air (a learned background colour)",
-                 build=build_3dgs)
+                 build=build_3dgs, options=SplatOptions)

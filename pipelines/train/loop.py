@@ -1,7 +1,8 @@
 """The training loop every model shares; it knows no model by name (the model interface is `model.base`).
 
 One step: pick a training view (a shuffled pass over the train split, as 3DGS), render it, loss
-0.8·L1 + 0.2·(1 − SSIM) plus the model's own terms (``model.regularizers(render, view)`` gives each as
+0.8·L1 + 0.2·(1 − SSIM) of ``model.photo(render, view)`` (the render, or the render through the view's
+appearance) against the photo, plus the model's own terms (``model.regularizers(render, view)`` gives each as
 weight and value: the loss adds weight × value, metrics.jsonl logs the value), backward, density
 statistics, Adam step, then refine / opacity reset when the schedule says so. The SH degree starts at 0
 and rises by one every ``sh_degree_interval`` steps. A model learns its training views through
@@ -407,7 +408,8 @@ def _view_step(cfg: TrainConfig, s: Session, step: int, images, cameras, world: 
         render = s.model.render(camera, sh_degree=sh_degree, backend=cfg.backend)
         if s.strategy is not None:
             s.strategy.step_pre_backward(render.means2d)
-        loss, _, _ = photometric_loss(render.rgb, target)
+        photo = s.model.photo(render, index)  # the render through the view's appearance, if it has one
+        loss, _, _ = photometric_loss(photo, target)
         extra = {}
         if render.transmission is not None:
             extra["mean_transmission"] = float(render.transmission.detach().mean())
@@ -423,7 +425,7 @@ def _view_step(cfg: TrainConfig, s: Session, step: int, images, cameras, world: 
         if stats:
             view_stats.append(s.strategy.view_statistics(render.means2d, render.radii, camera.width, camera.height,
                                                          grad_scale=float(total)))
-        psnr_sum += psnr(render.rgb.detach().clamp(0, 1), target)
+        psnr_sum += psnr(photo.detach().clamp(0, 1), target)
     if total > 1:
         s.model.end_batch()
         if before:
