@@ -79,10 +79,12 @@ def _cli(*args: str, quiet: bool = True) -> None:
     subprocess.run([*CLI, *(["-q"] if quiet else []), *args], cwd=REPO, check=True)
 
 
-def make_scene(cache: Path, name: str, mode: str) -> tuple[Path, Path]:
-    """(scene folder, its workspace with calibrate and seed done), made once per settings."""
+def make_scene(cache: Path, name: str, mode: str, more: dict[str, object] | None = None) -> tuple[Path, Path]:
+    """(scene folder, its workspace with calibrate and seed done), made once per settings; ``more``: synth
+    options on top of the scene's own (e.g. exposure-jitter)."""
     kind, options = SCENES[name]
     views, size, _ = MODES[mode]
+    options = {**options, **(more or {})}
     args = ["--preset", PRESET[kind], "--views", str(views), "--size", size, "--gt", "test", "--inscatter",
             *(part for key, value in options.items() for part in (f"--{key}", str(value)))]
     digest = hashlib.sha256(" ".join(args).encode()).hexdigest()[:10]

@@ -19,7 +19,7 @@ line per model and scene, then summary lines per scene:
 
 ``--bench`` runs the `bench` stage (`pipelines.bench.run`, what `scatter-recon bench` runs) on each scene
 instead, into ``--work``/<scene> (default: a temporary folder, removed at the end): every bench model of
-``--models`` (default: all seven the build can train) for ``--steps`` (default: train's budget for the
+``--models`` (default: all nine the build can train) for ``--steps`` (default: train's budget for the
 device), the paper's tables printed and written there, then one JSON line per scene with the wall time.
 """
 

@@ -12,7 +12,8 @@ Writes a normal workspace ``OUT/`` (calibrate and seed once, then ``train/<key>`
     report.html    the tables on one page, each model linked to its eval/<key>/report.html
 
 Bench keys and what they train: ``nerf``, ``3dgs``, ``hybrid``, ``full`` (that model), ``full-no-hl``,
-``full-no-mf``, ``full-no-fr`` (full with one consistency term off, as train --no-hl/--no-mf/--no-fr).
+``full-no-mf``, ``full-no-fr``, ``full-no-mv`` (full with one consistency term off, as train
+--no-hl/--no-mf/--no-fr/--no-mv) and ``full-paper-hl`` (full with --hl-form paper).
 Models with a medium get ``medium`` (fog or water). Every stage skips itself when it is up to date, so a
 second bench on the same OUT with one more model trains only that one, and an interrupted training run
 resumes from its last checkpoint.
@@ -36,7 +37,8 @@ from .common.stage import MANIFEST, read_manifest
 from .io.tables import BENCH_KEYS, build_tables, cells, display_name, html_page, markdown, ordered_keys
 from .render import PATHS
 
-# bench key → (train --model, the model options it sets: full with one consistency term off)
+# bench key → (train --model, the model options it sets: full with one consistency term off, or the
+# paper's literal L_HL)
 TRAIN_MODELS: dict[str, tuple[str, dict[str, Any]]] = {
     "nerf": ("nerf", {}),
     "3dgs": ("3dgs", {}),
@@ -45,6 +47,8 @@ TRAIN_MODELS: dict[str, tuple[str, dict[str, Any]]] = {
     "full-no-hl": ("full", {"haze_lines": False}),
     "full-no-mf": ("full", {"microflake": False}),
     "full-no-fr": ("full", {"frequency": False}),
+    "full-no-mv": ("full", {"multiview": False}),
+    "full-paper-hl": ("full", {"hl_form": "paper"}),
 }
 TABLES_JSON = "tables.json"
 REPORT = "report.html"
@@ -101,7 +105,7 @@ def scene_inputs(scene: Path) -> tuple[Path, Path | None]:
 def check_models(models) -> tuple[str, ...]:
     """The bench keys asked for, in the bench's order; a one-line UserError for an empty list, a key the
     bench does not know, or one whose train model this build lacks (looked up now, not at import).
-    ``None``: all seven, less (with a warning) those whose train model this build lacks."""
+    ``None``: all nine, less (with a warning) those whose train model this build lacks."""
     from .model.registry import SPECS
 
     if models is None:

@@ -228,7 +228,8 @@ def test_train_args_give_the_config_train_would_get(tmp_path):
 
     cfg = BenchConfig(scene=tmp_path, work=tmp_path / "out", steps=40, seed=3, backend=BACKEND, num_threads=1)
     keys = [k for k, (model, _) in TRAIN_MODELS.items() if model in SPECS]
-    assert {"3dgs", "hybrid", "full", "full-no-hl", "full-no-mf", "full-no-fr"} <= set(keys)
+    assert {"3dgs", "hybrid", "full", "full-no-hl", "full-no-mf", "full-no-fr", "full-no-mv",
+            "full-paper-hl"} <= set(keys)
     plain, extra = train_options(""), train_options("--eval-every 0 --medium-grid 8")
     for key in keys:
         own = train_config(cfg, key, "water")
@@ -284,8 +285,9 @@ def test_a_model_this_build_lacks_is_named(monkeypatch):
         check_models(("3dgs", "nerf"))
     message = str(exc.value)
     assert "'nerf'" in message and "does not have" in message and "\n" not in message
-    # the default (all seven) leaves it out instead, in the bench's order
-    assert check_models(None) == ("3dgs", "hybrid", "full", "full-no-hl", "full-no-mf", "full-no-fr")
+    # the default (all nine) leaves it out instead, in the bench's order
+    assert check_models(None) == ("3dgs", "hybrid", "full", "full-no-hl", "full-no-mf", "full-no-fr", "full-no-mv",
+                                  "full-paper-hl")
     assert check_models(("full", "3dgs", "full")) == ("3dgs", "full")
 
 

@@ -34,10 +34,13 @@ DISPLAY_NAMES: dict[str, str] = {
     "full-no-hl": "w/o haze-lines (L_HL)",
     "full-no-mf": "w/o microflake (L_MF)",
     "full-no-fr": "w/o frequency (L_FR)",
+    "full-no-mv": "w/o multi-view depth (L_MV)",
+    "full-paper-hl": "paper HL (literal L_HL)",
 }
 BENCH_KEYS = tuple(DISPLAY_NAMES)
 MAIN_KEYS = ("nerf", "3dgs", "hybrid", "full")  # Tables I and II: the methods compared
-ABLATION_KEYS = ("full", "full-no-hl", "full-no-mf", "full-no-fr", "hybrid")  # Table III (hybrid: w/o all terms)
+# Table III (hybrid: w/o all terms)
+ABLATION_KEYS = ("full", "full-no-hl", "full-no-mf", "full-no-fr", "full-no-mv", "full-paper-hl", "hybrid")
 ALL_KEYS = BENCH_KEYS  # the ground-truth and cost tables list every model that was run
 
 RELATIVE_MODEL, RELATIVE_REFERENCE = "full", "hybrid"
@@ -73,10 +76,12 @@ TABLES: tuple[TableSpec, ...] = (
               note="test views, foggy photo against the render"),
     TableSpec("table2", "Table II: cross-view consistency", MAIN_KEYS, _CONSISTENCY,
               note="ΔPSNR: max − min of the test views' PSNR; colour variance of the clean render and depth "
-                   "variance (÷ scene radius²) at the SfM anchors across the views that see them"),
+                   "variance (÷ scene radius²) at the held-out SfM anchors (every 5th track, read by no loss) "
+                   "across the views that see them"),
     TableSpec("table3", "Table III: ablation of the consistency terms", ABLATION_KEYS,
               (_PSNR, *_CONSISTENCY),
-              note="Hybrid (w/o consistency) is the full model without all three terms"),
+              note="Hybrid (w/o consistency) is the full model without all four terms; paper HL is the full "
+                   "model with the paper's literal L_HL (--hl-form paper)"),
     TableSpec("table_gt", "Against the ground truth", ALL_KEYS,
               (Column("gt_clean_psnr", "Clean PSNR (dB)", HIGHER), Column("gt_depth_absrel", "Depth AbsRel", LOWER),
                Column("airlight_err", "Airlight error", LOWER)),

@@ -52,8 +52,8 @@ def train_options(train_args: str):
 @click.argument("scene", type=click.Path(path_type=Path), metavar="SCENE")
 @output_opt("work", "Workspace folder; the tables are written into it.")
 @click.option("--models", default=None, metavar="KEY,KEY,...",
-              help="Bench models, from nerf, 3dgs, hybrid, full, full-no-hl, full-no-mf, full-no-fr "
-                   "[all seven that this build can train].")
+              help="Bench models, from nerf, 3dgs, hybrid, full, full-no-hl, full-no-mf, full-no-fr, "
+                   "full-no-mv, full-paper-hl [all nine that this build can train].")
 @click.option("--steps", type=int, default=None,
               help="Training steps of every model [train's budget: 30000 on CUDA, 3000 on the CPU].")
 @seed_opt
