@@ -133,10 +133,10 @@ def test_full_nan_stop_then_resume_equals_uninterrupted(tracked_fog, tmp_path):
     assert strip(reference) == strip(work / "train" / "full")
     saved = _final(reference)["consistency"]
     assert bool((saved["anchors"]["values"][:, 12] > 0).any()) and bool(saved["depths"]["cached"].any())
-    affine = _final(reference)["appearance"]["affine"]  # [V, 3, 4], moved off the identity by training
-    eye = torch.cat([torch.eye(3), torch.zeros(3, 1)], dim=1)
-    assert affine.shape[1:] == (3, 4) and float((affine - eye).abs().max()) > 1e-4
-    torch.testing.assert_close(_final(work / "train" / "full")["appearance"]["affine"], affine, rtol=0, atol=0)
+    deviation = _final(reference)["appearance"]["deviation"]  # [V, 3, 4], moved off zero by training
+    assert deviation.shape[1:] == (3, 4) and float(deviation.abs().max()) > 1e-4
+    torch.testing.assert_close(_final(work / "train" / "full")["appearance"]["deviation"], deviation, rtol=0,
+                               atol=0)
 
 
 def test_haze_line_batch_uses_the_render_for_its_view_and_the_cache_for_the_others(tracked_fog):

@@ -200,24 +200,127 @@ def test_held_out_anchors_are_every_fifth_track_and_disjoint_from_the_training_a
 # ------------------------------------------------------------------------------------------- appearance
 
 
-def test_view_appearance_maps_the_rendered_photo_of_its_view_only():
+def test_view_appearance_maps_the_rendered_photo_of_its_view_only_and_the_maps_average_to_the_identity():
     appearance = ViewAppearance([2, 5])
     rgb = torch.rand(4, 6, 3)
     for view in (2, 5, 7):
         torch.testing.assert_close(appearance.apply(rgb, view), rgb)  # identity at the start
-    with torch.no_grad():
-        appearance.params[1][:, :3] = torch.diag(torch.tensor([1.2, 0.9, 1.1]))
-        appearance.params[1][:, 3] = torch.tensor([0.01, 0.0, -0.02])
+    with torch.no_grad():  # raw deviations: view 5's map is I + (P_5 − mean P) = I + (P_5 − P_2) / 2
+        appearance.deviation[1, :, :3] = 2 * torch.diag(torch.tensor([0.2, -0.1, 0.1]))
+        appearance.deviation[1, :, 3] = 2 * torch.tensor([0.01, 0.0, -0.02])
     out = appearance.apply(rgb, 5)
     torch.testing.assert_close(out, rgb * torch.tensor([1.2, 0.9, 1.1]) + torch.tensor([0.01, 0.0, -0.02]))
-    torch.testing.assert_close(appearance.apply(rgb, 2), rgb)  # another training view: its own map
+    torch.testing.assert_close(appearance.apply(rgb, 2), rgb * torch.tensor([0.8, 1.1, 0.9])
+                               + torch.tensor([-0.01, 0.0, 0.02]))  # the other view: the mirror image
     torch.testing.assert_close(appearance.apply(rgb, 7), rgb)  # a test view: the identity
+    maps = appearance.matrices()
+    mean = (torch.tensor(maps[2][0]) + torch.tensor(maps[5][0])) / 2
+    torch.testing.assert_close(mean, torch.eye(3))
     expected = 0.2**2 + 0.1**2 + 0.1**2 + 0.01**2 + 0.02**2
     assert float(appearance.pull(5).detach()) == pytest.approx(expected, rel=1e-5)
-    assert float(appearance.pull(2).detach()) == 0.0 and appearance.pull(7) is None
+    assert float(appearance.pull(2).detach()) == pytest.approx(expected, rel=1e-5) and appearance.pull(7) is None
     state = appearance.state_dict()
     other = ViewAppearance([2, 5])
     other.load_state_dict(state)
     torch.testing.assert_close(other.apply(rgb, 5), out)
     with pytest.raises(ValueError, match="training views"):
         ViewAppearance([2, 6]).load_state_dict(state)
+
+
+def test_appearance_affine_recovers_per_view_gains_and_keeps_a_photo_s_gain_out_of_the_scene(tmp_path):
+    """On a small synth scene whose photos have per-view RGB gains (--exposure-jitter 0.1, no clipping):
+    the learned maps give each view's gain to within 5 % (after the common factor, which the maps leave
+    to the scene). Then one training photo is made 20 % brighter: that view's map takes the gain (all of
+    it but the 1/8 share the centred maps leave to the scene). And the clean render does not depend on the
+    maps at all: a gain put on one view's map changes its photo, not Ĵ."""
+    import json
+    import shutil
+
+    import numpy as np
+
+    from pipelines.calibrate import CalibrateConfig
+    from pipelines.calibrate import run as calibrate
+    from pipelines.io.images import read_image
+    from pipelines.io.maps import write_png
+    from pipelines.model.splat import SplatOptions
+    from pipelines.model.strategy import DensifyConfig
+    from pipelines.scene.dataset import load_dataset
+    from pipelines.scene.views import camera_from_view
+    from pipelines.seed import SeedConfig
+    from pipelines.seed import run as seed
+    from pipelines.synthesize import SynthConfig
+    from pipelines.synthesize import run as synth
+    from pipelines.train import TrainConfig
+    from pipelines.train import run as train
+
+    from .test_hybrid import _final
+    from .test_train import BACKEND
+
+    scene = synth(SynthConfig(out=tmp_path / "scene", preset="clear", views=10, size=(64, 48), num_points=300,
+                              gt="test", exposure_jitter=0.1, sky=(0.35, 0.4, 0.45)))
+    work = tmp_path / "work"
+    calibrate(CalibrateConfig(images=scene / "images", work=work, colmap=scene / "sparse" / "0"))
+    seed(SeedConfig(work=work))
+    brighter = tmp_path / "brighter"  # the same, with one training photo 20 % brighter
+    shutil.copytree(work, brighter)
+    changed = "0003.png"
+    photo = read_image(brighter / "calibrate" / "images" / changed).astype(np.float64) / 255.0
+    assert photo.max() < 0.83  # 1.2 × stays below 1
+    write_png(brighter / "calibrate" / "images" / changed, np.round(photo * 1.2 * 255).astype(np.uint8))
+
+    def trained(folder, appearance):
+        # no density control: the two scenes keep the same Gaussians, so what moves is their colours
+        run_dir = train(TrainConfig(work=folder, model="3dgs", run_name=appearance, max_steps=500, eval_every=0,
+                                    log_every=100, checkpoint_every=500, backend=BACKEND,
+                                    densify=DensifyConfig(enabled=False),
+                                    model_options=SplatOptions(appearance=appearance)))
+        return run_dir
+
+    def gain_at(maps, name, colour):  # the effective gain of a view's map at a colour
+        m = maps[name]
+        return (np.array(m["matrix"]) @ colour + np.array(m["offset"])) / colour
+
+    def loaded(folder, run_dir):
+        from pipelines.model.registry import SPECS
+        from pipelines.train.config import config_from_record
+        from pipelines.io.ply import read_gaussian_ply
+
+        record = json.loads((run_dir / "manifest.json").read_text())["config"]
+        cfg = config_from_record(record, folder)
+        dataset = load_dataset(folder / "calibrate", load_images=False)
+        model = SPECS["3dgs"].build(read_gaussian_ply(folder / "seed" / "gaussians_init.ply"), dataset, cfg)
+        model.load_state_dict(_final(run_dir))
+        return model, dataset
+
+    gains = json.loads((scene / "gt" / "exposure.json").read_text())["gains"]
+    runs = {(folder.name, appearance): trained(folder, appearance)
+            for folder in (work, brighter) for appearance in ("affine",)}
+    maps = json.loads((runs["work", "affine"] / "appearance.json").read_text())["views"]
+    assert len(maps) == 8  # the training views
+    learned, true, colours = [], [], {}
+    for name in maps:
+        photo = read_image(scene / "images" / name).reshape(-1, 3).astype(np.float64) / 255.0
+        assert float((photo >= 1.0).mean()) < 1e-3  # nothing clipped: the gain is all there is to find
+        colours[name] = photo.mean(0) / np.array(gains[name])  # the view's mean colour before its gain
+        learned.append(gain_at(maps, name, colours[name]))
+        true.append(np.array(gains[name]))
+    learned, true = np.array(learned), np.array(true)
+    error = (learned / learned.mean(0)) / (true / true.mean(0)) - 1
+    assert float(np.abs(true / true.mean(0) - 1).max()) > 0.15  # the gains to find are not small
+    assert float(np.abs(error).max()) < 0.05, error
+    # the brighter photo: its map takes the 20 % (up to the common factor, spread over the 8 maps) ...
+    other = json.loads((runs["brighter", "affine"] / "appearance.json").read_text())["views"]
+    ratio = gain_at(other, changed, colours[changed]) / gain_at(maps, changed, colours[changed])
+    assert np.all(np.abs(ratio / 1.2 ** (7 / 8) - 1) < 0.05), ratio
+    # Ĵ is appearance-free: a 20 % gain on one training view's map changes that view's photo only
+    model, dataset = loaded(work, runs["work", "affine"])
+    view = dataset.names.index(changed)
+    camera = camera_from_view(dataset.views[view])
+    with torch.no_grad():
+        before = model.render(camera, sh_degree=0, backend=BACKEND, components=True)
+        photo_before = model.photo(before, view)
+        model.appearance.deviation[model.appearance.slot[view], :, :3] += 0.2 * torch.eye(3) * 8 / 7
+        after = model.render(camera, sh_degree=0, backend=BACKEND, components=True)
+        photo_after = model.photo(after, view)
+    assert torch.equal(before.clean, after.clean) and torch.equal(before.rgb, after.rgb)
+    torch.testing.assert_close(photo_after - photo_before, 0.2 * before.rgb, rtol=1e-4, atol=1e-5)

@@ -23,7 +23,7 @@ class SplatOptions(ModelOptions):
     appearance: str = option("none", "--appearance", "Per-view appearance: none, or an affine colour map "
                              "(3×3 and an offset) of each training view's render, for photos whose exposure "
                              "or white balance changes.", choices=APPEARANCES)
-    appearance_lr: float = option(5e-3, "--appearance-lr", "Learning rate of the per-view colour maps, "
+    appearance_lr: float = option(2e-2, "--appearance-lr", "Learning rate of the per-view colour maps, "
                                   "decayed 10× over the run.")
     appearance_pull: float = option(1e-2, "--appearance-pull", "Weight of the L2 pull of each colour map "
                                     "toward the identity.")
@@ -123,7 +123,7 @@ class GaussianSplatModel(ModelHooks):
             groups.append({"name": "background", "params": [self.background], "lr": lr.background})
         if self.appearance is not None:
             rate = self.splat_options.appearance_lr
-            groups.append({"name": "appearance", "params": list(self.appearance.params), "lr": rate,
+            groups.append({"name": "appearance", "params": self.appearance.params, "lr": rate,
                            "lr_final": rate / 10})
         return groups
 
