@@ -375,12 +375,13 @@ def test_a_broken_plugin_is_left_out_with_a_warning(tmp_path):
 
 
 def test_models_options_come_from_their_specs_once():
-    """Each flag of train's model options is declared by a spec; hybrid and full share theirs, nerf's are
-    its own, and 3dgs has none."""
+    """Each flag of train's model options is declared by a spec; hybrid and full share theirs, the three
+    Gaussian models share the appearance's, nerf's are its own."""
     from pipelines.model.registry import SPECS
     from scattercli.commands.train import MODEL_FLAGS
 
-    assert SPECS["3dgs"].flags() == []
+    assert [flag.name for _, flag in SPECS["3dgs"].flags()] == ["--appearance", "--appearance-lr", "--appearance-pull"]
+    assert set(MODEL_FLAGS["--appearance"].fields) == {"3dgs", "hybrid", "full"}
     assert set(MODEL_FLAGS["--medium"].fields) == {"hybrid", "full"}
     assert set(MODEL_FLAGS["--no-hl"].fields) == {"full"}
     assert set(MODEL_FLAGS["--ray-batch"].fields) == {"nerf"}
@@ -390,8 +391,10 @@ def test_models_options_come_from_their_specs_once():
     from scattercli.commands.train import command, config_from_options, model_option_argv
     from pipelines.train.config import TrainConfig, model_spec
 
-    options = model_spec("full").default_options().updated({"kind": "water", "microflake": False, "hl_batch": 32})
+    options = model_spec("full").default_options().updated({"kind": "water", "microflake": False, "hl_batch": 32,
+                                                            "appearance": "affine", "hl_form": "paper"})
     argv = model_option_argv(TrainConfig(work=Path("w"), model="full", model_options=options, backend="cpu"))
-    assert argv == ["--medium", "water", "--no-mf", "--hl-batch", "32"]
+    assert argv == ["--appearance", "affine", "--medium", "water", "--no-mf", "--hl-form", "paper",
+                    "--hl-batch", "32"]
     with command.make_context("train", ["w", "--model", "full", "--backend", "cpu", *argv]) as ctx:
         assert config_from_options(ctx.params).model_options == options

@@ -147,7 +147,7 @@ def test_medium_options_are_refused_for_3dgs(foggy_scene, tmp_path):
     from pipelines.model.hybrid import HybridOptions
     from pipelines.train import run
 
-    with pytest.raises(UserError, match="--model 3dgs takes no model options, got HybridOptions"):
+    with pytest.raises(UserError, match="--model 3dgs takes SplatOptions, got HybridOptions"):
         run(_cfg(_copy_scene(foggy_scene, tmp_path), model="3dgs", model_options=HybridOptions()))
     with pytest.raises(UserError, match="--model hybrid takes HybridOptions, got FullOptions"):
         run(_cfg(_copy_scene(foggy_scene, tmp_path / "c"), model_options=FullOptions()))
