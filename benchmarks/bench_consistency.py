@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_generalize import MODES, REPO, SCENES, _cli, make_scene  # noqa: E402
+from bench_generalize import MODES, REPO, SCENES, _cli, _emit, make_scene  # noqa: E402
 
 # variant -> (train --model, its flags)
 VARIANTS: dict[str, tuple[str, list[str]]] = {
