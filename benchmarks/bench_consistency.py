@@ -165,13 +165,5 @@ def main() -> None:
            "train_args": args.train_args, "wall_min": round((time.perf_counter() - t0) / 60, 1)}, args.out)
 
 
-def _emit(line: dict, out: Path | None) -> None:
-    text = json.dumps(line)
-    print(text, flush=True)
-    if out is not None:
-        with open(out, "a", encoding="utf-8") as fh:
-            fh.write(text + "\n")
-
-
 if __name__ == "__main__":
     main()
