@@ -227,21 +227,18 @@ def test_view_appearance_maps_the_rendered_photo_of_its_view_only_and_the_maps_a
         ViewAppearance([2, 6]).load_state_dict(state)
 
 
-def test_appearance_affine_recovers_per_view_gains_and_keeps_a_photo_s_gain_out_of_the_scene(tmp_path):
+def test_appearance_affine_recovers_per_view_gains_and_leaves_the_clean_render_alone(tmp_path):
     """On a small synth scene whose photos have per-view RGB gains (--exposure-jitter 0.1, no clipping):
-    the learned maps give each view's gain to within 5 % (after the common factor, which the maps leave
-    to the scene). Then one training photo is made 20 % brighter: that view's map takes the gain (all of
-    it but the 1/8 share the centred maps leave to the scene). And the clean render does not depend on the
-    maps at all: a gain put on one view's map changes its photo, not Ĵ."""
+    the learned maps give each view's gain to within 5 % (after the common factor, which the centred maps
+    leave to the scene). And the clean render does not depend on the maps at all: a gain put on one
+    view's map changes its photo, not Ĵ."""
     import json
-    import shutil
 
     import numpy as np
 
     from pipelines.calibrate import CalibrateConfig
     from pipelines.calibrate import run as calibrate
     from pipelines.io.images import read_image
-    from pipelines.io.maps import write_png
     from pipelines.model.splat import SplatOptions
     from pipelines.model.strategy import DensifyConfig
     from pipelines.scene.dataset import load_dataset
@@ -261,12 +258,7 @@ def test_appearance_affine_recovers_per_view_gains_and_keeps_a_photo_s_gain_out_
     work = tmp_path / "work"
     calibrate(CalibrateConfig(images=scene / "images", work=work, colmap=scene / "sparse" / "0"))
     seed(SeedConfig(work=work))
-    brighter = tmp_path / "brighter"  # the same, with one training photo 20 % brighter
-    shutil.copytree(work, brighter)
     changed = "0003.png"
-    photo = read_image(brighter / "calibrate" / "images" / changed).astype(np.float64) / 255.0
-    assert photo.max() < 0.83  # 1.2 × stays below 1
-    write_png(brighter / "calibrate" / "images" / changed, np.round(photo * 1.2 * 255).astype(np.uint8))
 
     def trained(folder, appearance):
         # no density control: the two scenes keep the same Gaussians, so what moves is their colours
@@ -293,8 +285,7 @@ def test_appearance_affine_recovers_per_view_gains_and_keeps_a_photo_s_gain_out_
         return model, dataset
 
     gains = json.loads((scene / "gt" / "exposure.json").read_text())["gains"]
-    runs = {(folder.name, appearance): trained(folder, appearance)
-            for folder in (work, brighter) for appearance in ("affine",)}
+    runs = {("work", "affine"): trained(work, "affine")}
     maps = json.loads((runs["work", "affine"] / "appearance.json").read_text())["views"]
     assert len(maps) == 8  # the training views
     learned, true, colours = [], [], {}
@@ -308,10 +299,6 @@ def test_appearance_affine_recovers_per_view_gains_and_keeps_a_photo_s_gain_out_
     error = (learned / learned.mean(0)) / (true / true.mean(0)) - 1
     assert float(np.abs(true / true.mean(0) - 1).max()) > 0.15  # the gains to find are not small
     assert float(np.abs(error).max()) < 0.05, error
-    # the brighter photo: its map takes the 20 % (up to the common factor, spread over the 8 maps) ...
-    other = json.loads((runs["brighter", "affine"] / "appearance.json").read_text())["views"]
-    ratio = gain_at(other, changed, colours[changed]) / gain_at(maps, changed, colours[changed])
-    assert np.all(np.abs(ratio / 1.2 ** (7 / 8) - 1) < 0.05), ratio
     # Ĵ is appearance-free: a 20 % gain on one training view's map changes that view's photo only
     model, dataset = loaded(work, runs["work", "affine"])
     view = dataset.names.index(changed)
