@@ -258,50 +258,34 @@ def test_appearance_affine_recovers_per_view_gains_and_leaves_the_clean_render_a
     work = tmp_path / "work"
     calibrate(CalibrateConfig(images=scene / "images", work=work, colmap=scene / "sparse" / "0"))
     seed(SeedConfig(work=work))
-    changed = "0003.png"
-
-    def trained(folder, appearance):
-        # no density control: the two scenes keep the same Gaussians, so what moves is their colours
-        run_dir = train(TrainConfig(work=folder, model="3dgs", run_name=appearance, max_steps=500, eval_every=0,
-                                    log_every=100, checkpoint_every=500, backend=BACKEND,
-                                    densify=DensifyConfig(enabled=False),
-                                    model_options=SplatOptions(appearance=appearance)))
-        return run_dir
-
-    def gain_at(maps, name, colour):  # the effective gain of a view's map at a colour
-        m = maps[name]
-        return (np.array(m["matrix"]) @ colour + np.array(m["offset"])) / colour
-
-    def loaded(folder, run_dir):
-        from pipelines.model.registry import SPECS
-        from pipelines.train.config import config_from_record
-        from pipelines.io.ply import read_gaussian_ply
-
-        record = json.loads((run_dir / "manifest.json").read_text())["config"]
-        cfg = config_from_record(record, folder)
-        dataset = load_dataset(folder / "calibrate", load_images=False)
-        model = SPECS["3dgs"].build(read_gaussian_ply(folder / "seed" / "gaussians_init.ply"), dataset, cfg)
-        model.load_state_dict(_final(run_dir))
-        return model, dataset
-
+    # no density control: 500 steps of the seed's Gaussians, so that what the photos' gains move is colour
+    run_dir = train(TrainConfig(work=work, model="3dgs", run_name="affine", max_steps=500, eval_every=0,
+                                log_every=100, checkpoint_every=500, backend=BACKEND,
+                                densify=DensifyConfig(enabled=False), model_options=SplatOptions(appearance="affine")))
     gains = json.loads((scene / "gt" / "exposure.json").read_text())["gains"]
-    runs = {("work", "affine"): trained(work, "affine")}
-    maps = json.loads((runs["work", "affine"] / "appearance.json").read_text())["views"]
+    maps = json.loads((run_dir / "appearance.json").read_text())["views"]
     assert len(maps) == 8  # the training views
-    learned, true, colours = [], [], {}
-    for name in maps:
+    learned, true = [], []
+    for name, m in maps.items():
         photo = read_image(scene / "images" / name).reshape(-1, 3).astype(np.float64) / 255.0
         assert float((photo >= 1.0).mean()) < 1e-3  # nothing clipped: the gain is all there is to find
-        colours[name] = photo.mean(0) / np.array(gains[name])  # the view's mean colour before its gain
-        learned.append(gain_at(maps, name, colours[name]))
+        colour = photo.mean(0) / np.array(gains[name])  # the view's mean colour before its gain
+        learned.append((np.array(m["matrix"]) @ colour + np.array(m["offset"])) / colour)  # the map's gain there
         true.append(np.array(gains[name]))
     learned, true = np.array(learned), np.array(true)
     error = (learned / learned.mean(0)) / (true / true.mean(0)) - 1
     assert float(np.abs(true / true.mean(0) - 1).max()) > 0.15  # the gains to find are not small
     assert float(np.abs(error).max()) < 0.05, error
     # Ĵ is appearance-free: a 20 % gain on one training view's map changes that view's photo only
-    model, dataset = loaded(work, runs["work", "affine"])
-    view = dataset.names.index(changed)
+    from pipelines.io.ply import read_gaussian_ply
+    from pipelines.model.registry import SPECS
+    from pipelines.train.config import config_from_record
+
+    cfg = config_from_record(json.loads((run_dir / "manifest.json").read_text())["config"], work)
+    dataset = load_dataset(work / "calibrate", load_images=False)
+    model = SPECS["3dgs"].build(read_gaussian_ply(work / "seed" / "gaussians_init.ply"), dataset, cfg)
+    model.load_state_dict(_final(run_dir))
+    view = dataset.names.index("0003.png")
     camera = camera_from_view(dataset.views[view])
     with torch.no_grad():
         before = model.render(camera, sh_degree=0, backend=BACKEND, components=True)

@@ -78,8 +78,7 @@ def haze_line_loss(
                                                   for t in (observed, clean, transmission, backscatter))
     shared = shared_clean_colour(observed, transmission, backscatter, valid)[:, None]  # [A, 1, 3]
     line = observed - backscatter - transmission * shared  # [A, V, 3], zero in invalid entries
-    pull = transmission * (clean - shared)  # α_v (Ĵ_v − J*): its square is α_v² ‖Ĵ_v − J*‖²
-    pull = _masked(pull, valid)
+    pull = transmission * (clean - shared)  # α_v (Ĵ_v − J*), zero in invalid entries (α_v is zero there)
     per_anchor = ((line * line).sum(dim=(1, 2)) + (pull * pull).sum(dim=(1, 2))) / counts.clamp_min(1)
     anchors = (counts > 0).sum().clamp_min(1)
     return per_anchor.sum() / anchors

@@ -53,6 +53,7 @@ from .medium import MediumPoint
 
 HL_FORMS = ("least-squares", "paper")
 
+
 @dataclass(frozen=True)
 class FullOptions(HybridOptions):
     """`hybrid`'s options, and the terms of `full` and how each step samples them (all recorded in the train
@@ -320,11 +321,8 @@ class FullModel(HybridModel):
         return loss
 
     def _multiview(self, render: Render, view: int) -> Tensor:
-        a = self.anchors
-        elems = a.by_view.get(view)
-        if elems is None or len(elems) == 0:
-            return render.depth.sum() * 0
-        return anchor_depth_loss(render.depth, a.pixels[elems], a.depth[elems])
+        elems = self.anchors.by_view[view]  # every training view has an entry (regularizers checked the view)
+        return anchor_depth_loss(render.depth, self.anchors.pixels[elems], self.anchors.depth[elems])
 
     def _microflake(self, render: Render, view: int) -> Tensor:
         cache, camera = self.depths, self.cameras[view]
