@@ -240,3 +240,39 @@ def test_the_hybrid_model_holds_its_colours_when_asked():
     assert not any(g.get("hold_steps") for g in groups(HybridOptions()).values())
     with pytest.raises(ValueError, match="colour-hold"):
         HybridOptions(colour_hold=-1).check()
+
+
+def test_native_medium_trains_like_its_torch_twin(foggy_scene, tmp_path):
+    """Issue 24: 20 steps with the native medium kernels against the same 20 with the plain-torch twin.
+    Stated tolerance: every logged loss within 1e-4 relative, the test PSNR within 0.01 dB, the Gaussians and
+    the medium's lights within 1e-4 (parameters of order one), its extinction and albedo grid within 1e-3 (a
+    tenth of the 20 × 5e-4 that Adam can move a grid node in this run; measured: 9e-5). The float32 sums run in
+    another order, so not bit for bit. Left out of the parameter check: the SGGX rotation channels and the
+    sun direction, whose gradient is zero analytically while the microflakes are isotropic (the start): there
+    both kernels give rounding noise, which Adam (eps 1e-15) turns into steps of its learning rate whatever
+    the noise's size, so the two runs differ there by up to steps × lr in both directions alike."""
+    from dataclasses import replace
+
+    from pipelines.model.hybrid import HybridOptions
+    from pipelines.train import run
+
+    work = _copy_scene(foggy_scene, tmp_path)
+    runs = {}
+    for kernel in ("native", "torch"):
+        options = replace(HybridOptions(resolution=8, samples=16), kernel=kernel)
+        runs[kernel] = run(_cfg(work, run_name=kernel, max_steps=20, model_options=options))
+    rows = {k: [json.loads(line) for line in (d / "metrics.jsonl").read_text().splitlines()] for k, d in runs.items()}
+    assert len(rows["native"]) == len(rows["torch"]) >= 4
+    for a, b in zip(rows["native"], rows["torch"]):
+        assert a["num_gaussians"] == b["num_gaussians"]
+        assert abs(a["loss"] - b["loss"]) <= 1e-4 * abs(b["loss"]), (a["step"], a["loss"], b["loss"])
+    manifests = {k: json.loads((d / "manifest.json").read_text()) for k, d in runs.items()}
+    assert abs(manifests["native"]["result"]["test_psnr"] - manifests["torch"]["result"]["test_psnr"]) < 0.01
+    assert manifests["native"]["config"]["model_options"]["kernel"] == "native"
+    native, twin = _final(runs["native"]), _final(runs["torch"])
+    for name, value in twin["gaussians"].items():
+        torch.testing.assert_close(native["gaussians"][name], value, rtol=0, atol=1e-4, msg=name)
+    a, b = native["medium"]["params"], twin["medium"]["params"]
+    torch.testing.assert_close(a["grid"][..., :6], b["grid"][..., :6], rtol=0, atol=1e-3)  # fog: σ, albedo
+    for name in ("log_sigma_scale", "log_ambient", "log_sun", "background_logit"):
+        torch.testing.assert_close(a[name], b[name], rtol=0, atol=1e-4, msg=name)

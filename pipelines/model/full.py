@@ -33,7 +33,7 @@ the checkpoint, so a resumed run continues exactly.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -49,7 +49,6 @@ from ..raster.sampling import bilinear_taps, gather_taps
 from ..scene.views import camera_from_view
 from .base import ModelSpec, Render, option
 from .hybrid import HybridModel, HybridOptions, build_hybrid
-from .medium import MediumPoint
 
 HL_FORMS = ("least-squares", "paper")
 
@@ -340,11 +339,9 @@ class FullModel(HybridModel):
         seen = cache.in_front(points)  # [P, V]
         seen[:, cache.slot[view]] = True  # in front of the rendered surface by construction
         seen &= (surface > 0)[:, None]
-        point = field.query(points)
         omega_out = cache.centers[None] - points[:, None]  # [P, V, 3] toward each camera
         omega_out = omega_out / omega_out.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        per_point = MediumPoint(**{f.name: getattr(point, f.name)[:, None] for f in fields(MediumPoint)})
-        radiance = field.inscatter(per_point, omega_out)  # [P, V, 3]
+        radiance = field.radiance(points, omega_out)  # [P, V, 3]
         loss = microflake_consistency(radiance, seen)
         depth_now = render.depth.detach()
         self._write(lambda: cache.store(view, depth_now))

@@ -40,6 +40,8 @@ from .base import ModelSpec, Render, option
 from .gaussians import scene_extent
 from .medium import MediumField, MediumInit
 from .medium_init import initial_medium, up_direction
+from .medium_native import KERNELS
+from .medium_native import total_variation as native_total_variation
 from .medium_view import EVALUATIONS
 from .splat import GaussianSplatModel, SplatOptions
 
@@ -91,6 +93,9 @@ class HybridOptions(SplatOptions):
                        "colours over distance (fog), single-image haze-lines, or defaults.",
                        choices=("tracks", "hazelines", "default"))
     init_views: int = 8  # views the haze-lines initialisation looks at
+    kernel: str = option("auto", "--medium-kernel", "The medium's lattice, lookups and prior in native CPU kernels "
+                         "(auto: on the CPU) or in plain torch (their twin; CUDA always uses it).",
+                         choices=KERNELS)
     precision: str = option("auto", "--medium-precision", "bf16 autocast for the medium branch: on CUDA (auto), "
                             "everywhere (bf16) or never.", choices=("auto", "bf16", "fp32"))
 
@@ -100,6 +105,8 @@ class HybridOptions(SplatOptions):
             raise ValueError(f"--medium must be one of {', '.join(MEDIA)}, got {self.kind!r}")
         if self.evaluation not in EVALUATIONS:
             raise ValueError(f"--medium-eval must be one of {', '.join(EVALUATIONS)}, got {self.evaluation!r}")
+        if self.kernel not in KERNELS:
+            raise ValueError(f"--medium-kernel must be one of {', '.join(KERNELS)}, got {self.kernel!r}")
         if self.precision not in ("auto", "bf16", "fp32"):
             raise ValueError(f"--medium-precision must be auto, bf16 or fp32, got {self.precision!r}")
         if self.init not in ("tracks", "hazelines", "default"):
@@ -206,7 +213,8 @@ class HybridModel(GaussianSplatModel):
     def regularizers(self, render: Render, view: int) -> dict[str, tuple[float, Tensor]]:
         terms = super().regularizers(render, view)  # the appearance's pull, with --appearance affine
         if self.config.tv_weight:
-            terms["medium_tv"] = (self.config.tv_weight, total_variation(self.medium.params["grid"]))
+            tv = native_total_variation if self.medium.native() else total_variation
+            terms["medium_tv"] = (self.config.tv_weight, tv(self.medium.params["grid"]))
         return terms
 
     def param_groups(self) -> list[dict[str, Any]]:
@@ -332,7 +340,7 @@ def build_hybrid(init: GaussianPly, dataset, cfg, model_class: type = HybridMode
     center, half = scene_box(dataset, init.means)
     start = initial_medium(dataset, mcfg)
     field = MediumField(mcfg.kind, center, half, mcfg.resolution, sigma_unit=1.0 / extent, init=start,
-                        up=up_direction(dataset))
+                        up=up_direction(dataset), kernel=mcfg.kernel)
     return model_class(params, extent, cfg.learning_rates, field, mcfg, start,
                        reach=farthest_point(dataset, init.means), **extra)
 

@@ -53,6 +53,7 @@ from torch import Tensor
 
 from ..common.media import MEDIA
 from ..common.rotations import rotmat_from_unit
+from . import medium_native
 
 
 def contract(y: Tensor) -> Tensor:  # [P, 3] box coordinates -> [P, 3] in [-2, 2]
@@ -181,12 +182,15 @@ class MediumField:
     """Raw grid plus global lights; tensors live in ``params`` (a ParameterDict the optimiser sees)."""
 
     def __init__(self, kind: str, box_center, box_half, resolution: int, sigma_unit: float, init: MediumInit,
-                 dtype: torch.dtype = torch.float32, up=(0.0, 0.0, 1.0)):
+                 dtype: torch.dtype = torch.float32, up=(0.0, 0.0, 1.0), kernel: str = "torch"):
         if kind not in MEDIA:
             raise ValueError(f"medium must be one of {MEDIA}, got {kind!r}")
         if resolution < 2:
             raise ValueError(f"medium grid resolution must be ≥ 2, got {resolution}")
         self.kind = kind
+        # "native": the fused CPU kernels of medium_native where the tensors allow (CPU float32), "auto" the
+        # same, "torch": always this module's code (the kernels' twin)
+        self.kernel = kernel
         self.resolution = int(resolution)
         self.sigma_unit = float(sigma_unit)
         self.box_center = torch.as_tensor(np.asarray(box_center, np.float64), dtype=dtype)
@@ -270,6 +274,10 @@ class MediumField:
         return torch.sigmoid(self.params["background_logit"])
 
     # ---- the field ----
+    def native(self) -> bool:
+        """Whether the native kernels evaluate this field now (``kernel`` and where the grid lives)."""
+        return self.kernel in ("native", "auto") and medium_native.usable(self.params["grid"])
+
     def grid_coords(self, points: Tensor) -> Tensor:  # [P, 3] world -> [P, 3] in [-1, 1]
         y = (points - self.box_center) / self.box_half
         return contract(y) / 2
@@ -306,6 +314,14 @@ class MediumField:
         phase = sggx_phase(point.sggx_log_scales, point.sggx_quats, self.sun_direction, omega_out)
         return point.albedo * (self.ambient + self.sun_radiance * phase[..., None])
 
+    def radiance(self, points: Tensor, omega_out: Tensor) -> Tensor:  # [P, 3], [P, V, 3] unit -> [P, V, 3]
+        """L_s at each point toward each of its V directions (the points and directions are constants)."""
+        if self.native():
+            return medium_native.radiance(self, points, omega_out)
+        point = self.query(points.detach())
+        per_point = MediumPoint(**{name: getattr(point, name)[:, None] for name in MediumPoint.__dataclass_fields__})
+        return self.inscatter(per_point, omega_out.detach())
+
     def integrate(
         self,
         origins: Tensor,  # [R, 3]
@@ -313,6 +329,9 @@ class MediumField:
         t_nodes: Tensor,  # [R, K+1] increasing distances, t_0 = 0 for integrals from the camera
     ) -> RayIntegrals:
         """Transmittances and in-scattered radiance at every node (midpoint rule per interval)."""
+        if self.native():
+            trans_d, trans_b, scatter = medium_native.integrate(self, origins, dirs, t_nodes)
+            return RayIntegrals(trans_direct=trans_d, trans_back=trans_b, scatter=scatter)
         num_rays, num_nodes = t_nodes.shape
         mids = 0.5 * (t_nodes[:, 1:] + t_nodes[:, :-1])  # [R, K]
         delta = (t_nodes[:, 1:] - t_nodes[:, :-1])[..., None]  # [R, K, 1]

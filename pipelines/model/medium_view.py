@@ -23,6 +23,7 @@ from torch import Tensor
 
 from ..raster import Camera
 from ..scene.rays import pixel_directions
+from . import medium_native
 from .medium import MediumField, RayIntegrals, trilinear
 
 
@@ -116,7 +117,8 @@ class FrustumMedium:
                             (2 * w / self.w_far - 1).clamp(-1, 1)], dim=-1)
 
     def read(self, coords: Tensor) -> GaussianMedium:  # [N, 3] from ``lattice_coords``
-        values = trilinear(self.volume, coords)  # [N, 6]
+        interpolate = medium_native.trilinear if self.field.native() else trilinear
+        values = interpolate(self.volume, coords)  # [N, 6]
         return GaussianMedium(trans_direct=values[:, 0:3], scatter=values[:, 3:6])
 
     def background(self) -> tuple[Tensor, Tensor]:  # ([H, W, 3] A_∞, [H, W, 3] τ_D(far))

@@ -46,7 +46,6 @@ _CSRC = Path(__file__).with_name("csrc")
 _SOURCES = [_CSRC / name for name in ("projection.cpp", "forward.cpp", "backward.cpp", "bindings.cpp")]
 _BASE_FLAGS = ["-O3", "-fopenmp", "-ffp-contract=off", "-std=c++17"]
 _lock = threading.Lock()
-_extension: ModuleType | None = None
 
 
 def _cpu_flags() -> set[str]:
@@ -78,36 +77,44 @@ def build_directory(name: str) -> Path:
     return path
 
 
-def compile_flags() -> tuple[str, list[str]]:
-    """(extension name, C++ flags) for this machine."""
+def compile_flags(base: str = "scatter_raster_cpu") -> tuple[str, list[str]]:
+    """(extension name, C++ flags) for this machine; ``base`` names the extension."""
     march = _march()
-    name = "scatter_raster_cpu" + (f"_{march.replace('-', '_')}" if march else "_generic")
+    name = base + (f"_{march.replace('-', '_')}" if march else "_generic")
     return name, _BASE_FLAGS + ([f"-march={march}"] if march else [])
 
 
-def load_extension() -> ModuleType:
-    """Compile (first call) or load the cached native rasterizer."""
-    global _extension
-    if _extension is not None:
-        return _extension
+_extensions: dict[str, ModuleType] = {}
+
+
+def build_extension(base: str, sources: list[Path]) -> ModuleType:
+    """Compile (first call) or load the cached extension ``base`` from C++ ``sources``, with this module's flags.
+    The medium's kernels (model/csrc) are built here too, so that every native kernel has the same build."""
+    if base in _extensions:
+        return _extensions[base]
     with _lock:
-        if _extension is None:
+        if base not in _extensions:
             from torch.utils.cpp_extension import load
 
             # ninja lives next to this interpreter in a virtualenv, which need not be on PATH
             bin_dir = os.path.dirname(sys.executable)
             if bin_dir not in os.environ.get("PATH", "").split(os.pathsep):
                 os.environ["PATH"] = bin_dir + os.pathsep + os.environ.get("PATH", "")
-            name, flags = compile_flags()
-            _extension = load(
+            name, flags = compile_flags(base)
+            _extensions[base] = load(
                 name=name,
-                sources=[str(path) for path in _SOURCES],
+                sources=[str(path) for path in sources],
                 extra_cflags=flags,
                 extra_ldflags=["-fopenmp"],
                 build_directory=str(build_directory(name)),
                 verbose=bool(os.environ.get("SCATTER_RECON_VERBOSE_BUILD")),
             )
-    return _extension
+    return _extensions[base]
+
+
+def load_extension() -> ModuleType:
+    """Compile (first call) or load the cached native rasterizer."""
+    return build_extension("scatter_raster_cpu", _SOURCES)
 
 
 @dataclass(frozen=True)

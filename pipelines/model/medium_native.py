@@ -1,0 +1,151 @@
+"""Native CPU kernels of the medium (csrc/medium.cpp), with the plain-torch code of `medium` as their twin.
+
+Three differentiable operations, each the same maths as its twin and tested against it forward and backward
+(tests/test_medium_native.py):
+
+- ``integrate(field, origins, dirs, t_nodes)`` = ``MediumField.integrate``: per ray, K lookups of the raw grid
+  (contraction, trilinear gather, decode, SGGX in-scatter) and the cumulative transmittances and in-scatter,
+  in one fused pass; the backward recomputes each ray and walks it in reverse. Gradients reach the raw grid,
+  the log σ scales, the height rate and the global lights (through ambient, sun radiance and the unit sun
+  direction, which torch computes from their raw parameters).
+- ``radiance(field, points, omega_out)`` = ``MediumField.radiance``: the in-scattered radiance at P points toward
+  V directions each (the microflake term), one lookup per point and V phase evaluations.
+- ``trilinear(values, coords)`` = ``medium.trilinear`` with constant coordinates (the per-Gaussian read of the
+  frustum lattice).
+- ``total_variation(grid)`` = ``losses.medium.total_variation``.
+
+The kernels run on CPU float32 tensors; everywhere else (CUDA, float64, coordinates that need a gradient) the
+twin runs. They are built on first use with the rasterizer's build (`raster.native.build_extension`).
+
+Tolerance against the twin (float32 both): the sums run in another order, so results agree to float
+rounding, not bit for bit; the tests hold forward values to rtol 1e-5 and gradients to rtol 1e-4 of the
+twin evaluated in float64.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from ..raster.native import build_extension
+
+_SOURCES = [Path(__file__).with_name("csrc") / "medium.cpp"]
+KERNELS = ("auto", "native", "torch")
+
+
+def load():
+    return build_extension("scatter_medium_cpu", _SOURCES)
+
+
+def usable(*tensors: Tensor) -> bool:
+    """Whether the native kernels can take these tensors (CPU float32)."""
+    return all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors)
+
+
+def _f32(t: Tensor) -> Tensor:
+    return t.detach().to(torch.float32).contiguous()
+
+
+class _Integrate(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, grid, scale, height_rate, ambient, sun, sun_dir, constants, origins, dirs, t_nodes):
+        center, half, up, sigma_unit, water = constants
+        args = [_f32(t) for t in (grid, scale, height_rate, ambient, sun, sun_dir, center, half, up)]
+        rays = [_f32(t) for t in (origins, dirs, t_nodes)]
+        trans_d, trans_b, scatter = load().integrate_forward(*args, sigma_unit, water, *rays,
+                                                             torch.get_num_threads())
+        ctx.args, ctx.rays, ctx.constants = args, rays, (sigma_unit, water)
+        return trans_d, trans_b, scatter
+
+    @staticmethod
+    def backward(ctx, g_trans_d, g_trans_b, g_scatter):
+        sigma_unit, water = ctx.constants
+        shape = ctx.rays[2].shape + (3,)
+
+        def dense(g):
+            return torch.zeros(shape) if g is None else g.to(torch.float32).contiguous()
+
+        grads = load().integrate_backward(*ctx.args, sigma_unit, water, *ctx.rays, dense(g_trans_d),
+                                          dense(g_trans_b), dense(g_scatter), torch.get_num_threads())
+        return (*grads, None, None, None, None)
+
+
+def integrate(field, origins: Tensor, dirs: Tensor, t_nodes: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """(τ_D, τ_B, S) of ``field.integrate`` through the fused kernel (the camera rays are constants)."""
+    p = field.params
+    constants = (field.box_center, field.box_half, field.up, float(field.sigma_unit), field.kind == "water")
+    trans_d, trans_b, scatter = _Integrate.apply(p["grid"], p["log_sigma_scale"], p["height_rate"], field.ambient,
+                                                 field.sun_radiance, field.sun_direction, constants, origins.detach(),
+                                                 dirs.detach(), t_nodes.detach())
+    return trans_d, trans_b, scatter
+
+
+class _Radiance(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, grid, ambient, sun, sun_dir, constants, points, omega_out):
+        scale, height_rate, center, half, up, sigma_unit, water = constants
+        args = [_f32(t) for t in (grid, scale, height_rate, ambient, sun, sun_dir, center, half, up)]
+        rays = [_f32(points), _f32(omega_out)]
+        ctx.args, ctx.rays, ctx.constants = args, rays, (sigma_unit, water)
+        return load().radiance_forward(*args, sigma_unit, water, *rays, torch.get_num_threads())
+
+    @staticmethod
+    def backward(ctx, grad):
+        sigma_unit, water = ctx.constants
+        grads = load().radiance_backward(*ctx.args, sigma_unit, water, *ctx.rays, grad.to(torch.float32).contiguous(),
+                                         torch.get_num_threads())
+        return (*grads, None, None, None)
+
+
+def radiance(field, points: Tensor, omega_out: Tensor) -> Tensor:
+    """``field.radiance``: L_s at points [P, 3] toward unit directions [P, V, 3] -> [P, V, 3] (constant points)."""
+    p = field.params
+    constants = (p["log_sigma_scale"], p["height_rate"], field.box_center, field.box_half, field.up,
+                 float(field.sigma_unit), field.kind == "water")
+    return _Radiance.apply(p["grid"], field.ambient, field.sun_radiance, field.sun_direction, constants,
+                           points.detach(), omega_out.detach())
+
+
+class _Trilinear(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, values, coords):
+        coords = _f32(coords)
+        ctx.save_for_backward(coords)
+        ctx.values_shape = values.shape
+        ctx.values = values.detach()
+        return load().trilinear_forward(_f32(values), coords, torch.get_num_threads())
+
+    @staticmethod
+    def backward(ctx, grad):
+        (coords,) = ctx.saved_tensors
+        return load().trilinear_backward(_f32(ctx.values), coords, grad.to(torch.float32).contiguous(),
+                                         torch.get_num_threads()), None
+
+
+def trilinear(values: Tensor, coords: Tensor) -> Tensor:
+    """``medium.trilinear`` with constant ``coords``: [D0, D1, D2, C] at [P, 3] -> [P, C]."""
+    if min(values.shape[:3]) < 2:
+        raise ValueError(f"trilinear needs at least 2 nodes per axis, got {list(values.shape[:3])}")
+    return _Trilinear.apply(values, coords.detach())
+
+
+class _TotalVariation(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, grid):
+        value, grad = load().total_variation(_f32(grid), torch.get_num_threads())
+        ctx.save_for_backward(grad)
+        return value
+
+    @staticmethod
+    def backward(ctx, g):
+        (grad,) = ctx.saved_tensors
+        return g * grad
+
+
+def total_variation(grid: Tensor) -> Tensor:
+    """``losses.medium.total_variation`` in one pass (value and gradient together)."""
+    if grid.dim() != 4 or min(grid.shape[:3]) < 2:
+        raise ValueError(f"grid must be [X, Y, Z, C] with at least 2 nodes per axis, got {list(grid.shape)}")
+    return _TotalVariation.apply(grid)
