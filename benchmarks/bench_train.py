@@ -6,9 +6,9 @@
 
 --model hybrid: 3dgs and hybrid are trained one after the other on the same imported scene, each in a
 fresh process (so that each reports its own peak RSS), and the line gives both rates and
-``step_time_ratio`` = hybrid's seconds per step ÷ 3dgs's (the goal: ≤ 1.5 on the CPU) and hybrid's peak
+``step_time_ratio`` = hybrid's seconds per step ÷ 3dgs's (issue 24's goal: ≤ 1.3 on the CPU) and hybrid's peak
 RSS (the goal: < 1.5 GB). --model full does the same against hybrid: the consistency terms may add at
-most 25 % to the step time (issue 23's goal, ratio ≤ 1.25). --repeats N interleaves N runs of each and
+most 10 % to the step time (issue 24's goal, ratio ≤ 1.1). --repeats N interleaves N runs of each and
 keeps each model's fastest.
 
 Speed: the scene is imported (calibrate --colmap, seed) into a temporary workspace, trained for --steps
@@ -105,7 +105,7 @@ def one_model(args) -> dict:
 
 
 # --model X is timed against REFERENCE[X], with the goal on X's seconds per step ÷ the reference's
-REFERENCE = {"hybrid": ("3dgs", 1.5), "full": ("hybrid", 1.25)}
+REFERENCE = {"hybrid": ("3dgs", 1.3), "full": ("hybrid", 1.1)}  # issue 24's goals
 
 
 def compare_models(args) -> dict:
