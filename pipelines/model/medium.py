@@ -328,7 +328,8 @@ class MediumField:
         dirs: Tensor,  # [R, 3] unit
         t_nodes: Tensor,  # [R, K+1] increasing distances, t_0 = 0 for integrals from the camera
     ) -> RayIntegrals:
-        """Transmittances and in-scattered radiance at every node (midpoint rule per interval)."""
+        """Transmittances and in-scattered radiance at every node (midpoint rule per interval). The native
+        kernel treats the rays as constants (every caller's are); this code also differentiates in them."""
         if self.native():
             trans_d, trans_b, scatter = medium_native.integrate(self, origins, dirs, t_nodes)
             return RayIntegrals(trans_direct=trans_d, trans_back=trans_b, scatter=scatter)

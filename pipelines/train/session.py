@@ -121,8 +121,8 @@ class Session:
 def make_optimizer(model: Model) -> torch.optim.Adam:
     """Adam over the model's groups (learning rates come from the schedule). PyTorch's fused kernel where every
     parameter allows it (floating point, on the CPU or CUDA): the same update in one pass over all parameters
-    instead of a dozen elementwise operations per tensor, measured 6× faster on the CPU for the medium's
-    32³ grid (4.6 ms against 0.76 ms a step, 2 threads)."""
+    instead of a dozen elementwise operations per tensor: on the CPU, for the medium's 32³ grid and 1.7k
+    Gaussians, 0.76 ms a step against 4.6 ms (2 threads)."""
     groups = model.param_groups()
     params = [p for g in groups for p in g["params"]]
     fused = bool(params) and all(p.is_floating_point() and p.device.type in ("cpu", "cuda") for p in params) \
