@@ -52,7 +52,7 @@ class CalibrateConfig:
     enhance: str = "auto"  # feature extraction only: auto | none | wb | clahe | dehaze
     max_features: int = MAX_FEATURES
     second_pass: bool = True  # retry the images that did not register with permissive settings
-    fast: bool = False  # the mapper on every core: faster, poses no longer bit-reproducible
+    fast: bool = False  # matching and the mapper on every core: faster, poses no longer bit-reproducible
     camera_model: str = "SIMPLE_RADIAL"
     single_camera: bool = True
     max_image_size: int = 1600
@@ -227,6 +227,7 @@ def _run_sfm(cfg: CalibrateConfig, names: list[str], ctx: StageContext) -> dict:
     report["determinism"] = {
         "seed": cfg.seed, "image_ids": "name order",
         "mapper_threads": "all (--fast)" if cfg.fast else 1,
+        "matcher_threads": "all (--fast)" if cfg.fast else 1,
         "reproducible": not cfg.fast and not use_cuda and not budget_hit,
     }
 

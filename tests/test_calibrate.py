@@ -470,6 +470,21 @@ def test_enhance_auto_registers_murky_views_that_plain_sift_cannot(murky, tmp_pa
         np.testing.assert_array_equal(colmap_io.cam_from_world(image), poses[image.name])
     np.testing.assert_array_equal(*(np.array([c.params for c in m.cameras.values()]) for m in models))
     assert report["determinism"]["reproducible"] is True
+    assert report["determinism"]["matcher_threads"] == report["determinism"]["mapper_threads"] == 1
+
+
+def test_only_fast_matches_and_maps_on_more_than_one_thread():
+    """Threaded matching and mapping are what made two runs of the same photos differ: one thread each by
+    default, the configured count with --fast."""
+    import pycolmap
+
+    from pipelines.scene import sfm
+
+    for fast, threads in ((False, 1), (True, 3)):
+        opts = sfm.SfmOptions(images=Path("."), num_threads=3, fast=fast)
+        assert sfm.match_options(opts, pycolmap.Device.cpu, guided=True).num_threads == threads
+        mapping = sfm.mapping_options(opts, pycolmap.Device.cpu)
+        assert (mapping.num_threads, mapping.mapper.num_threads) == (threads, -1 if fast else 1)
 
 
 def test_second_pass_registers_what_the_first_could_not(murky, tmp_path):

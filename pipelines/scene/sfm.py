@@ -43,7 +43,7 @@ class SfmOptions:
 # image first, single-threaded in name order, at a 32-pixel size with one feature (a fraction of a
 # second), and clears those features; the real extraction then fills the existing rows with whatever
 # thread count. Every RANSAC and mapper seed is set from --seed, as is each worker thread's generator,
-# and the mapper, bundle adjustment included, runs on one thread unless --fast.
+# and the matcher and the mapper, bundle adjustment included, run on one thread unless --fast.
 
 SEQUENCE_WINDOW = 10      # sequential matching: each frame with the next 10 (COLMAP's default overlap)
 LOOP_PAIRS_PER_IMAGE = 5  # loop closure: each frame with its 5 most similar frames beyond the window
@@ -153,7 +153,10 @@ def match_options(cfg: SfmOptions, device, guided: bool):
     import pycolmap
 
     matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = cfg.num_threads
+    # One matching thread unless --fast: with two, one CI run in about thirty gave poses 0.3 % of the scene
+    # radius apart from the same photos (a murky 20-view scene; 24 local runs, loaded or not, all agreed),
+    # and COLMAP's maintainers call only single-threaded matching deterministic.
+    matching.num_threads = cfg.num_threads if cfg.fast else 1
     matching.use_gpu = device == pycolmap.Device.cuda
     matching.guided_matching = guided
     return matching

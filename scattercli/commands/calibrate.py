@@ -31,7 +31,7 @@ from ..options import force_opt, images_arg, output_opt, seed_opt, threads_opt
 @click.option("--second-pass/--no-second-pass", default=True, show_default=True,
               help="Retry images that did not register with permissive SIFT and matching.")
 @click.option("--fast", is_flag=True,
-              help="Run the mapper on every core: quicker, but two runs no longer give identical poses.")
+              help="Run matching and the mapper on every core: quicker, but two runs no longer give identical poses.")
 @click.option("--camera-model", default="SIMPLE_RADIAL", show_default=True, help="COLMAP camera model for SfM.")
 @click.option("--single-camera/--camera-per-image", default=True, show_default=True,
               help="One shared camera for all photos, or one per photo.")
