@@ -11,7 +11,10 @@ Writes ``WORK/render/<run>/``::
     <split>/transmission/<name>.npy  float32 [H, W, 3] transmission of the direct signal (1 in clear air)
     <split>/alpha/<name>.png         accumulated opacity of the Gaussians
     video.mp4                        rgb | clean side by side along ``--path`` (orbit or interp)
-    point_cloud.ply                  the Gaussians, standard 3DGS layout (models with Gaussians)
+    point_cloud.ply                  the Gaussians, standard 3DGS layout (models with Gaussians); with a
+                                     medium, its colours are the clean scene's (what SuperSplat shows)
+    cameras.json                     the cameras in the 3DGS reference layout (models with Gaussians)
+    clean_scene.json                 with a medium: how to show point_cloud.ply clean elsewhere (background)
     medium.npz                       the medium on a regular grid over its box, and its lights
     manifest.json
 
@@ -140,6 +143,15 @@ def _render_all(cfg: RenderConfig, run_dir: Path, device: torch.device, ctx: Sta
     if grid is not None:
         _write_npz(ctx.staging / "medium.npz", grid)
         ctx.outputs["medium"] = "medium.npz"
+    if ply is not None:
+        from .io.splat_viewers import write_cameras_json, write_clean_scene
+
+        write_cameras_json(ctx.staging / "cameras.json", dataset.views)
+        ctx.outputs["cameras"] = "cameras.json"
+        if grid is not None:  # a medium: the Gaussians' colours are the clean scene's, the sky its background
+            write_clean_scene(ctx.staging / "clean_scene.json", "point_cloud.ply", grid["background"], degree,
+                              dataset.views)
+            ctx.outputs["clean_scene"] = "clean_scene.json"
     rate = f"{fps:.1f} FPS" if fps else "no views"
     info(f"render: {len(views)} {cfg.split} views of {cfg.run_name} at {rate} (render only, "
          f"{views[0].width}×{views[0].height})" if views else f"render: no {cfg.split} views")
@@ -147,26 +159,18 @@ def _render_all(cfg: RenderConfig, run_dir: Path, device: torch.device, ctx: Sta
         info(f"render: video of {ctx.extra['video']['frames']} frames ({cfg.path}) at "
              f"{ctx.extra['video']['render_fps'] or 0:.1f} FPS")
     info(f"render: images in {cfg.split}/{{rgb,clean,medium,depth,depth_color,transmission,alpha}}/"
-         f"{', point_cloud.ply' if ply is not None else ''}{', medium.npz' if grid is not None else ''}"
+         f"{', point_cloud.ply, cameras.json' if ply is not None else ''}"
+         f"{', medium.npz, clean_scene.json' if grid is not None and ply is not None else ''}"
+         f"{', medium.npz' if grid is not None and ply is None else ''}"
          f"{', video.mp4' if 'video' in ctx.outputs else ''} → {Path(cfg.work) / 'render' / cfg.run_name}")
 
 
-@torch.no_grad()
 def _render_view(model, view, sh_degree: int, backend: str, device: torch.device) -> dict[str, np.ndarray]:
-    """The components of one view as numpy arrays (images clamped to [0, 1])."""
+    """The components of one view as numpy arrays (the same function the viewer renders with)."""
+    from .model.frames import render_frame
     from .scene.views import camera_from_view
 
-    render = model.render(camera_from_view(view, device), sh_degree=sh_degree, backend=backend, components=True)
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-
-    def image(t: torch.Tensor) -> np.ndarray:
-        return t.clamp(0, 1).float().cpu().numpy()
-
-    return {"rgb": image(render.rgb), "clean": image(render.clean), "medium": image(render.medium),
-            "alpha": image(render.alpha[..., 0]),
-            "depth": render.depth[..., 0].float().cpu().numpy(),
-            "transmission": render.transmission.float().cpu().numpy()}
+    return render_frame(model, camera_from_view(view, device), sh_degree, backend)
 
 
 def _write_video(cfg: RenderConfig, model, dataset, degree: int, device, path: Path) -> tuple[int, float | None]:

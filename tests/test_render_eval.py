@@ -162,6 +162,44 @@ def test_point_cloud_reads_back_and_renders_what_the_checkpoint_renders(trained,
     assert torch.equal(a, b)
 
 
+def test_clean_scene_export_is_what_a_plain_3dgs_viewer_draws_without_the_medium(trained, rendered):
+    """What SuperSplat does with point_cloud.ply (the ordinary 3DGS composite over the background colour that
+    clean_scene.json names) gives the hybrid run's clean image; cameras.json holds the calibrated cameras."""
+    from pipelines.io.ply import read_gaussian_ply
+    from pipelines.model import gaussians as G
+    from pipelines.model.splat import GaussianSplatModel
+    from pipelines.scene.views import camera_from_view
+    from pipelines.train import load_run, sh_degree_at
+
+    assert not (rendered["3dgs"] / "clean_scene.json").exists()
+    out = rendered["hybrid"]
+    record = json.loads((out / "clean_scene.json").read_text())
+    assert record["ply"] == "point_cloud.ply" and record["background_hex"].startswith("#")
+    model, dataset, cfg, step = load_run(trained / "train" / "hybrid")
+    degree = sh_degree_at(step, cfg.sh_degree_interval, cfg.max_sh_degree)
+    assert record["sh_degree"] == degree
+    sky = torch.tensor(record["background_rgb"])
+    assert torch.allclose(sky, model.medium.background.detach().float(), atol=1e-6)
+    plain = GaussianSplatModel(G.params_from_ply(read_gaussian_ply(out / "point_cloud.ply"), cfg.max_sh_degree), 1.0,
+                               cfg.learning_rates, tuple(sky.tolist()))
+    for index in dataset.split("test"):
+        camera = camera_from_view(dataset.views[index])
+        with torch.no_grad():
+            clean = model.render(camera, sh_degree=degree, backend=BACKEND, components=True).clean
+            drawn = plain.render(camera, sh_degree=degree, backend=BACKEND).rgb
+            photographed = model.render(camera, sh_degree=degree, backend=BACKEND).rgb
+        assert float((clean - drawn).abs().max()) < 1e-5
+        assert float((photographed - drawn).abs().mean()) > 0.01  # and it is not the foggy picture
+
+    cameras = json.loads((out / "cameras.json").read_text())
+    assert [c["img_name"] for c in cameras] == [Path(v.name).stem for v in dataset.views]
+    for record, view in zip(cameras, dataset.views):
+        c2w = np.eye(4)
+        c2w[:3, :3], c2w[:3, 3] = np.array(record["rotation"]), np.array(record["position"])
+        assert np.allclose(np.linalg.inv(c2w), view.cam_from_world, atol=1e-9)
+        assert (record["fx"], record["fy"]) == (float(view.K[0][0]), float(view.K[1][1]))
+
+
 def test_medium_grid_only_for_a_model_with_a_medium(rendered):
     assert not (rendered["3dgs"] / "medium.npz").exists()
     with np.load(rendered["hybrid"] / "medium.npz", allow_pickle=False) as grid:
