@@ -11,7 +11,7 @@ import click
 from pipelines import __version__
 
 # Each name is a module in scattercli.commands exposing a click command called ``command``.
-COMMANDS = ("run", "calibrate", "seed", "train", "render", "eval", "bench", "synth", "dehaze")
+COMMANDS = ("run", "calibrate", "seed", "train", "render", "eval", "view", "bench", "synth", "dehaze")
 
 
 def _echo_error(exc) -> bool:

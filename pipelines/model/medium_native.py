@@ -149,3 +149,10 @@ def total_variation(grid: Tensor) -> Tensor:
     if grid.dim() != 4 or min(grid.shape[:3]) < 2:
         raise ValueError(f"grid must be [X, Y, Z, C] with at least 2 nodes per axis, got {list(grid.shape)}")
     return _TotalVariation.apply(grid)
+
+
+if __name__ == "__main__":  # `make setup` builds the kernels here, before the first run needs them
+    from ..raster.native import build_directory, compile_flags
+
+    load()
+    print("native medium kernels built in", build_directory(compile_flags("scatter_medium_cpu")[0]))

@@ -61,3 +61,18 @@ class DeviceImages:
             rows = (views == v).nonzero()[:, 0]
             out[rows.to(out.device)] = self.pixels(v, pixels[rows])
         return out
+
+
+def camera_from_pose(c2w: np.ndarray, fov_y: float, width: int, height: int,
+                     device: torch.device | str = "cpu") -> Camera:
+    """A pinhole camera from a camera-to-world pose (OpenCV axes, as a viewer's camera) and a vertical field
+    of view: square pixels, the principal point at the image centre."""
+    c2w = np.asarray(c2w, dtype=np.float64)
+    if c2w.shape != (4, 4) or not np.isfinite(c2w).all():
+        raise ValueError(f"camera_from_pose needs a finite [4, 4] pose, got shape {c2w.shape}")
+    if not 0 < fov_y < np.pi:
+        raise ValueError(f"vertical field of view must be in (0, pi), got {fov_y}")
+    focal = 0.5 * height / np.tan(0.5 * fov_y)
+    K = np.array([[focal, 0.0, 0.5 * width], [0.0, focal, 0.5 * height], [0.0, 0.0, 1.0]])
+    return Camera(viewmat=torch.tensor(np.linalg.inv(c2w), dtype=torch.float32, device=device),
+                  K=torch.tensor(K, dtype=torch.float32, device=device), width=int(width), height=int(height))
