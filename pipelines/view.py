@@ -24,12 +24,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .common.console import info
+from .common.console import always, info
 from .common.errors import UserError
 
 SETTLE_S = 0.2  # the camera has stopped when no update came for this long
 THUMB_HEIGHT = 96  # pixels of the photos shown in the frustums
 JPEG_QUALITY = (75, 90)  # moving, still
+STOP_WAIT_S = 0.5  # how long a stop waits for viser to close its connections
 BEYOND = 160.0  # the depth sent where a ray hits nothing (viser's depth encoding ends at 167.7 scene units)
 
 
@@ -119,6 +120,7 @@ class ClientView(threading.Thread):
         self.frame, self.frame_still, self.frame_version = None, False, -1
         self.first_image_s: float | None = None
         self.connected = time.monotonic()
+        self.closed = threading.Event()  # the tab went away
         client.camera.on_update(lambda _camera: self.moved())
 
     def moved(self) -> None:
@@ -142,7 +144,7 @@ class ClientView(threading.Thread):
         return c2w, float(cam.fov), float(cam.aspect)
 
     def run(self) -> None:
-        while not self.app.stopping.is_set():
+        while not (self.app.stopping.is_set() or self.closed.is_set()):
             with self.changed:
                 self.changed.wait(0.05)
                 version, moving = self.version, time.monotonic() - self.last_move < SETTLE_S
@@ -154,7 +156,7 @@ class ClientView(threading.Thread):
                 camera = self.app.scene.camera(c2w, fov, aspect, 1.0 if still else self.app.scene.preview_scale)
                 frame = self.app.scene.frame(camera)
             except Exception as exc:  # a closed tab mid-render, or a bug: say it once, keep serving others
-                if not self.app.stopping.is_set():
+                if not (self.app.stopping.is_set() or self.closed.is_set()):
                     info(f"view: a render failed ({type(exc).__name__}: {exc})")
                 return
             with self.changed:
@@ -170,7 +172,8 @@ class ClientView(threading.Thread):
         self.client.scene.set_background_image(image, format="jpeg", jpeg_quality=JPEG_QUALITY[int(still)],
                                                depth=depth)
         if self.first_image_s is None:
-            self.first_image_s = time.monotonic() - self.connected
+            self.first_image_at = time.monotonic()
+            self.first_image_s = self.first_image_at - self.connected
             self.app.first_images.append(self.first_image_s)
 
     def still_frame(self) -> dict[str, np.ndarray]:
@@ -216,7 +219,7 @@ class Viewer:
         show_points.on_update(lambda _e: setattr(self.points, "visible", show_points.value) if self.points else None)
         save.on_click(lambda event: self._save(event.client))
         self.server.on_client_connect(self._connect)
-        self.server.on_client_disconnect(lambda client: self.clients.pop(client.client_id, None))
+        self.server.on_client_disconnect(self._disconnect)
 
     # ---- the scene ----
     def _add_cameras(self) -> list:
@@ -258,6 +261,11 @@ class Viewer:
         worker.start()
         worker.moved()
 
+    def _disconnect(self, client) -> None:
+        worker = self.clients.pop(client.client_id, None)
+        if worker is not None:
+            worker.closed.set()
+
     def _jump(self, client, c2w: np.ndarray, fov: float, index: int) -> None:
         """Move ``client``'s camera to training camera ``index``; its frustum, whose photo would cover the
         render from there, is hidden (and the one hidden before shown again)."""
@@ -292,11 +300,15 @@ class Viewer:
         client.add_notification("Saved", str(target), auto_close_seconds=4.0)
 
     def stop(self) -> None:
+        """End the renders (the one in flight finishes), then the server. viser's own stop waits up to 6 s
+        for an open tab's websocket to close; it gets STOP_WAIT_S here, and a tab still open then is cut
+        when the process ends (nothing is being written by then)."""
         self.stopping.set()
-        workers = list(self.clients.values())
-        self.server.stop()
-        for worker in workers:
-            worker.join(timeout=1.5)
+        for worker in list(self.clients.values()):
+            worker.join(timeout=1.0)
+        closer = threading.Thread(target=self.server.stop, name="viser-stop", daemon=True)
+        closer.start()
+        closer.join(timeout=STOP_WAIT_S)
 
 
 def _thumbnail(image: np.ndarray) -> np.ndarray:
@@ -354,7 +366,7 @@ def run(cfg: ViewConfig) -> Path:
         # all interfaces: this machine's name, which another machine can open
         shown = socket.gethostname() if cfg.host in ("0.0.0.0", "::", "") else cfg.host
         address = f"http://{f'[{shown}]' if ':' in shown else shown}:{viewer.server.get_port()}"
-        info(f"view: {scene.name} ({getattr(scene.model, 'name', '?')}, step {scene.step}) at {address} "
+        always(f"view: {scene.name} ({getattr(scene.model, 'name', '?')}, step {scene.step}) at {address} "
              f"(Ctrl-C stops); saved views → {out_dir}")
         t0 = time.monotonic()
         while not stop.wait(0.2):

@@ -61,6 +61,7 @@ class Browser:
             time.sleep(0.05)
         self.ws = connect(pages[0]["webSocketDebuggerUrl"], max_size=2**27, open_timeout=timeout)
         self.next_id = 0
+        self.events: list[dict] = []
         self.call("Page.enable")
         self.call("Emulation.setDeviceMetricsOverride", width=width, height=height, deviceScaleFactor=1,
                   mobile=False)
@@ -72,13 +73,23 @@ class Browser:
         t0 = time.monotonic()
         while True:
             message = json.loads(self.ws.recv(timeout=max(0.1, timeout - (time.monotonic() - t0))))
-            if message.get("id") == wanted:
+            if "method" in message:  # an event: kept for `open`
+                self.events.append(message)
+            elif message.get("id") == wanted:
                 if "error" in message:
                     raise RuntimeError(f"{method}: {message['error']}")
                 return message.get("result", {})
 
-    def open(self, url: str) -> None:
+    def open(self, url: str, timeout: float = 30.0) -> None:
+        """Navigate and wait for the page's load event (screenshots taken mid-navigation fail)."""
+        self.events = []
         self.call("Page.navigate", url=url)
+        t0 = time.monotonic()
+        while not any(e.get("method") == "Page.loadEventFired" for e in self.events):
+            left = timeout - (time.monotonic() - t0)
+            if left <= 0:
+                raise RuntimeError(f"{url} did not load within {timeout:.0f} s")
+            self.events.append(json.loads(self.ws.recv(timeout=left)))
 
     def evaluate(self, expression: str):
         result = self.call("Runtime.evaluate", expression=expression, returnByValue=True, awaitPromise=True)

@@ -200,6 +200,41 @@ def test_render_and_eval_take_a_nerf(trained):
     assert metrics["color_var"] > 0 and metrics["depth_var"] > 0
 
 
+def test_the_viewer_shows_a_nerf_as_render_writes_it(trained):
+    """`view` renders a NeRF through the same frame function: a test camera gives render's PNG, and a
+    browser camera at a new pose and a wide window gives a picture; a model without a medium offers
+    rgb and depth."""
+    import cv2
+
+    from pipelines.model.frames import display
+    from pipelines.scene.views import camera_from_view
+    from pipelines.view import Scene, ViewConfig, Viewer
+
+    work = trained.parent.parent
+    scene = Scene(ViewConfig(work=work, run_name="nerf", backend="cpu"))
+    view = scene.dataset.views[scene.dataset.split("test")[0]]
+    written = cv2.imread(str(work / "render" / "nerf" / "test" / "rgb" / f"{Path(view.name).stem}.png"))[..., ::-1]
+    assert np.array_equal(display(scene.frame(camera_from_view(view)), "rgb"), written)
+    c2w = np.linalg.inv(np.asarray(view.cam_from_world, dtype=np.float64))
+    c2w[:3, 3] -= 0.1 * c2w[:3, 2] * scene.dataset.scene_radius  # a step back
+    frame = scene.frame(scene.camera(c2w, 0.9, 16 / 9, scale=0.5))
+    assert frame["rgb"].shape[1] > frame["rgb"].shape[0] and frame["rgb"].std() > 0.01
+    assert display(frame, "depth").shape == frame["rgb"].shape
+    viewer = Viewer(scene, "127.0.0.1", _free_port(), work / "view")
+    try:
+        assert viewer.mode.options == ("rgb", "depth") and viewer.blend.disabled
+    finally:
+        viewer.stop()
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
 def test_options_of_nerf_refused_for_other_models(fog):
     done = _cli("train", str(fog), "--model", "3dgs", "--ray-batch", "64", check=False)
     assert done.returncode == 2 and "--ray-batch" in done.stderr and "Traceback" not in done.stderr

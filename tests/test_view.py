@@ -67,6 +67,19 @@ def test_the_viewers_frame_is_what_render_writes(trained):  # noqa: F811
         assert (still.width, still.height) == (view.width, view.height)
 
 
+def test_the_modes_follow_the_model(trained):  # noqa: F811
+    from pipelines.view import Scene, ViewConfig, Viewer
+
+    for run, modes in (("3dgs", ("rgb", "depth")), ("hybrid", ("rgb", "clean", "medium", "depth", "transmission"))):
+        viewer = Viewer(Scene(ViewConfig(work=trained, run_name=run, backend=BACKEND)), "127.0.0.1", _free_port(),
+                        trained / "view")
+        try:
+            assert viewer.mode.options == modes and viewer.blend.disabled == (run == "3dgs")
+            assert len(viewer.frustums) == len(viewer.scene.train_views) and viewer.points is not None
+        finally:
+            viewer.stop()
+
+
 def test_the_medium_slider_runs_from_clean_to_the_photograph():
     """0 gives the clean image, 1 the rgb render bit for bit; between, a one-surface pixel is the image
     formation with the density scaled: Ĵ T^b + A (1 − T^b)."""
@@ -92,9 +105,11 @@ def test_the_medium_slider_runs_from_clean_to_the_photograph():
 # ---------------------------------------------------------------- the server
 
 
-def _start(work: Path, *args: str) -> tuple[subprocess.Popen, str]:
-    """``view`` as a process of its own group; (process, address) once it says where it serves."""
-    proc = subprocess.Popen([*CLI, "view", str(work), *args], env=_env(), stdout=subprocess.PIPE,
+def _start(work: Path, *args: str, quiet: bool = False) -> tuple[subprocess.Popen, str]:
+    """``view`` as a process of its own group; (process, address) once it says where it serves (even
+    with -q)."""
+    proc = subprocess.Popen([*CLI, *(["-q"] if quiet else []), "view", str(work), *args], env=_env(),
+                            stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, start_new_session=True)
     lines = []
     for line in proc.stdout:
@@ -113,10 +128,10 @@ def _group_gone(pgid: int) -> bool:
     return False
 
 
-@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
-def test_the_server_stops_on_a_signal_within_two_seconds_and_leaves_nothing(trained, signame):  # noqa: F811
+@pytest.mark.parametrize("signame,quiet", [("SIGINT", False), ("SIGTERM", True)])
+def test_the_server_stops_on_a_signal_within_two_seconds_and_leaves_nothing(trained, signame, quiet):  # noqa: F811
     port = _free_port()
-    proc, address = _start(trained, "--run", "hybrid", "--port", str(port), "--backend", BACKEND)
+    proc, address = _start(trained, "--run", "hybrid", "--port", str(port), "--backend", BACKEND, quiet=quiet)
     assert address == f"http://127.0.0.1:{port}"
     t0 = time.monotonic()
     proc.send_signal(getattr(signal, signame))
@@ -124,7 +139,7 @@ def test_the_server_stops_on_a_signal_within_two_seconds_and_leaves_nothing(trai
     took = time.monotonic() - t0
     assert proc.returncode == 0, rest
     assert took < 2.0, f"{signame}: stopped after {took:.2f} s"
-    assert f"view: stopped ({signame})" in rest and "Traceback" not in rest
+    assert (f"view: stopped ({signame})" in rest) != quiet and "Traceback" not in rest
     assert _group_gone(proc.pid)
     with socket.socket() as probe:  # the port is free again
         probe.bind(("127.0.0.1", port))
@@ -217,6 +232,13 @@ def test_a_real_browser_shows_the_fog_and_the_clean_scene_and_saves_the_view(tra
             while not (set(saved_root.glob("hybrid-*")) - before if saved_root.exists() else set()):
                 assert time.monotonic() - t0 < 30, "Save view wrote nothing"
                 time.sleep(0.2)
+            # Ctrl-C with the tab still open and its camera moving: the render in flight ends, then the server
+            browser.evaluate("window.dispatchEvent(new WheelEvent('wheel', {deltaY: 40}))")
+            t0 = time.monotonic()
+            proc.send_signal(signal.SIGINT)
+            rest = proc.communicate(timeout=30)[0]
+            took = time.monotonic() - t0
+        assert took < 2.0, f"stopped {took:.2f} s after SIGINT with a tab open"
         saved = sorted(set(saved_root.glob("hybrid-*")) - before)[0]
         names = {p.name for p in saved.iterdir()}
         assert {"rgb.png", "clean.png", "medium.png", "depth.png", "transmission.png", "depth.npy",
@@ -224,7 +246,9 @@ def test_a_real_browser_shows_the_fog_and_the_clean_scene_and_saves_the_view(tra
         record = json.loads((saved / "camera.json").read_text())
         assert record["run"] == "hybrid" and record["mode"] == "clean" and len(record["camera_to_world"]) == 4
     finally:
-        proc.send_signal(signal.SIGINT)
-        rest = proc.communicate(timeout=30)[0]
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            rest = proc.communicate(timeout=30)[0]
     assert proc.returncode == 0 and "Traceback" not in rest, rest
+    assert _group_gone(proc.pid)
     assert "view: saved the current view" in rest

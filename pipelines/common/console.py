@@ -40,6 +40,14 @@ def info(message: str) -> None:
     console.print(message, soft_wrap=True)
 
 
+def always(message: str) -> None:
+    """A line shown even with -q (what a user cannot do without: the address a server listens on)."""
+    quiet = console.quiet
+    console.quiet = False
+    console.print(message, soft_wrap=True)
+    console.quiet = quiet
+
+
 def warn(message: str) -> None:
     # Warnings are shown even with -q.
     quiet = console.quiet
