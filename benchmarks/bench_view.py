@@ -3,9 +3,11 @@
     .venv/bin/python benchmarks/bench_view.py [--scene sample_data/fog] [--models 3dgs,hybrid,full,nerf]
                                               [--steps 1000] [--poses 24] [--threads 2] [--work DIR]
 
-The scene is imported (calibrate --colmap, seed) into a temporary workspace and each model trained for
---steps (or --work names a workspace with finished runs). Timed through the viewer's own path
-(`pipelines.view.Scene`: `render_frame`, then `display` and the JPEG encode the browser receives):
+The scene is imported (calibrate --colmap, seed) into a temporary workspace (or --work, kept) and each
+model without a run there trained for --steps (NeRF for --nerf-steps: its render costs the same after few
+steps). Timed through the viewer's own path
+(`pipelines.view.Scene`: `render_frame`, then `display` and the JPEG encode the browser receives), at
+the photos' size and with the still's long side at 1280 (``--max-sizes``: the view of a real photo):
 
 - ``first_image_s``: the first still after the run is loaded (the first camera, the photo's size), as a
   tab that has just connected gets it;
@@ -67,46 +69,55 @@ def encode(image: np.ndarray, quality: int) -> int:
     return len(buf)
 
 
-def measure(work: Path, run: str, poses: int, preview: float) -> dict:
+def measure(work: Path, run: str, poses: int, preview: float, max_size: int = 0) -> dict:
     from pipelines.model.frames import display
     from pipelines.scene.views import camera_from_view
     from pipelines.view import JPEG_QUALITY, Scene, ViewConfig
 
-    t0 = time.perf_counter()
-    scene = Scene(ViewConfig(work=work, run_name=run, backend="cpu", preview_scale=preview))
+    t0 = time.perf_counter()  # loading includes the viewer's first, cost-measuring render
+    scene = Scene(ViewConfig(work=work, run_name=run, backend="cpu", preview_scale=preview, max_size=max_size))
     load_s = time.perf_counter() - t0
     view = scene.train_views[0]
     c2w = np.linalg.inv(np.asarray(view.cam_from_world, dtype=np.float64))
     fov = float(2 * np.arctan2(view.height / 2, float(view.K[1][1])))
     aspect = view.width / view.height
 
-    def shown(pose: np.ndarray, scale: float, quality: int) -> None:
-        frame = scene.frame(scene.camera(pose, fov, aspect, scale))
-        encode(display(frame, "rgb", 1.0), quality)
+    def shown(pose: np.ndarray, still: bool) -> None:
+        # as a tab's thread does: the moving size from the model's measured cost, a still in bands
+        camera = scene.camera(pose, fov, aspect, 1.0 if still else scene.moving_scale(aspect))
+        frame = scene.frame(camera, (lambda: False) if still else None)
+        encode(display(frame, "rgb", 1.0), JPEG_QUALITY[int(still)])
 
+    still = scene.camera(c2w, fov, aspect)
     t0 = time.perf_counter()
-    shown(c2w, 1.0, JPEG_QUALITY[1])
+    shown(c2w, False)  # a tab's first image: its camera has just been set, so it is a moving one
     first_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    shown(c2w, True)
+    first_still_s = time.perf_counter() - t0
+    moving = scene.camera(c2w, fov, aspect, scene.moving_scale(aspect))
     path = arc(c2w, float(scene.dataset.scene_radius), poses)
     rates = {}
-    for label, scale, quality in (("moving", preview, JPEG_QUALITY[0]), ("still", 1.0, JPEG_QUALITY[1])):
+    for label, is_still in (("moving", False), ("still", True)):
+        # a slow still (over 1 s) is timed on a quarter of the poses
+        timed = path[: max(2, poses // 4)] if is_still and first_still_s > 1 else path
         t0 = time.perf_counter()
-        for pose in path:
-            shown(pose, scale, quality)
-        rates[label] = len(path) / (time.perf_counter() - t0)
+        for pose in timed:
+            shown(pose, is_still)
+        rates[label] = len(timed) / (time.perf_counter() - t0)
     camera = camera_from_view(view)
     scene.frame(camera)
+    reps = max(2, len(path) // 2) if first_still_s < 1 else 2
     t0 = time.perf_counter()
-    for _ in range(len(path) // 2):
+    for _ in range(reps):
         scene.frame(camera)
-    reference = (len(path) // 2) / (time.perf_counter() - t0)
-    moving_size = scene.camera(c2w, fov, aspect, preview)
+    reference = reps / (time.perf_counter() - t0)
     return {"model": scene.model.name, "run": run, "gaussians": scene.model.num_gaussians if scene.model.gaussians
-            is not None else 0, "still_size": [int(view.width), int(view.height)],
-            "moving_size": [moving_size.width, moving_size.height], "load_s": round(load_s, 3),
-            "first_image_s": round(first_s, 3), "moving_fps": round(rates["moving"], 2),
-            "still_fps": round(rates["still"], 2), "reference_render_fps": round(reference, 2),
-            "ratio": round(rates["moving"] / reference, 3)}
+            is not None else 0, "still_size": [still.width, still.height],
+            "moving_size": [moving.width, moving.height], "load_s": round(load_s, 3),
+            "first_image_s": round(first_s, 3), "first_still_s": round(first_still_s, 3),
+            "moving_fps": round(rates["moving"], 2), "still_fps": round(rates["still"], 2),
+            "reference_render_fps": round(reference, 2), "ratio": round(rates["moving"] / reference, 3)}
 
 
 def browser_first_image(work: Path, run: str, port: int) -> dict | None:
@@ -140,28 +151,37 @@ def main() -> None:
     parser.add_argument("--scene", type=Path, default=REPO / "sample_data" / "fog")
     parser.add_argument("--models", default="3dgs,hybrid,full,nerf")
     parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--nerf-steps", type=int, default=200)
     parser.add_argument("--poses", type=int, default=24)
     parser.add_argument("--preview-scale", type=float, default=0.5)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--port", type=int, default=8790)
-    parser.add_argument("--work", type=Path, default=None, help="a workspace with finished runs of --models")
+    parser.add_argument("--max-sizes", default="0,1280",
+                        help="still long sides to measure (0: the photos'; 1280: a real photo's size)")
+    parser.add_argument("--work", type=Path, default=None,
+                        help="a workspace to use (and keep): the scene is imported and a model trained there where "
+                             "it has no run yet")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     models = [m for m in args.models.split(",") if m]
     with tempfile.TemporaryDirectory() as tmp:
-        work = args.work
-        if work is None:
-            work = import_scene(args.scene, Path(tmp) / "work")
-            medium = ["--medium", "water" if "underwater" in args.scene.name else "fog"]
-            for model in models:
-                subprocess.run([*CLI, "train", str(work), "--model", model, "--max-steps", str(args.steps),
-                                "--eval-every", "0", "--checkpoint-every", str(args.steps), "--backend", "cpu",
-                                "--num-threads", str(args.threads), *(medium if model in ("hybrid", "full") else [])],
-                               check=True)
+        work = args.work or Path(tmp) / "work"
+        if not (work / "seed").is_dir():
+            import_scene(args.scene, work)
+        medium = ["--medium", "water" if "underwater" in args.scene.name else "fog"]
         for model in models:
-            row = {"bench": "view", "device": "cpu", "threads": torch.get_num_threads(),
-                   **measure(work, model, args.poses, args.preview_scale)}
-            page = browser_first_image(work, model, args.port)
+            if (work / "train" / model / "manifest.json").exists():
+                continue
+            # a NeRF's render costs the same after few steps (its networks have a fixed size)
+            steps = args.nerf_steps if model == "nerf" else args.steps
+            subprocess.run([*CLI, "train", str(work), "--model", model, "--max-steps", str(steps),
+                            "--eval-every", "0", "--checkpoint-every", str(steps), "--backend", "cpu",
+                            "--num-threads", str(args.threads), *(medium if model in ("hybrid", "full") else [])],
+                           check=True)
+        for model, max_size in [(m, int(x)) for m in models for x in args.max_sizes.split(",")]:
+            row = {"bench": "view", "device": "cpu", "threads": torch.get_num_threads(), "max_size": max_size,
+                   **measure(work, model, args.poses, args.preview_scale, max_size)}
+            page = browser_first_image(work, model, args.port) if max_size == 0 else None
             row["browser_connect_s"] = None if page is None else round(page["connect_s"], 3)
             row["browser_first_image_s"] = None if page is None else round(page["first_image_s"], 3)
             first = row["browser_first_image_s"] if page is not None else row["first_image_s"]

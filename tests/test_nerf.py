@@ -211,6 +211,7 @@ def test_the_viewer_shows_a_nerf_as_render_writes_it(trained):
     from pipelines.view import Scene, ViewConfig, Viewer
 
     work = trained.parent.parent
+    _cli("render", str(work), "--run", "nerf", "--path", "none", "--backend", "cpu")  # skipped when up to date
     scene = Scene(ViewConfig(work=work, run_name="nerf", backend="cpu"))
     view = scene.dataset.views[scene.dataset.split("test")[0]]
     written = cv2.imread(str(work / "render" / "nerf" / "test" / "rgb" / f"{Path(view.name).stem}.png"))[..., ::-1]
