@@ -30,7 +30,6 @@ from .common.errors import UserError
 SETTLE_S = 0.2  # the camera has stopped when no update came for this long
 MOVING_FPS = 8.0  # what a moving frame's size is chosen for (the goal is 5)
 MIN_SIDE = 16  # pixels of a moving frame's short side, however slow the model
-BAND_S = 0.3  # a still slower than this is rendered in bands, so that a move can interrupt it
 THUMB_HEIGHT = 96  # pixels of the photos shown in the frustums
 JPEG_QUALITY = (75, 90)  # moving, still
 STOP_WAIT_S = 0.5  # how long a stop waits for viser to close its connections
@@ -99,11 +98,6 @@ class Scene:
         floor = MIN_SIDE / max(1, min(width, height))
         return float(min(self.preview_scale, max(budget, floor), 1.0))
 
-    def still_bands(self, camera) -> int:
-        """Row bands to render a still in, so that each takes about BAND_S (1 for a quick model)."""
-        cost = self.pixel_s * camera.width * camera.height
-        return int(min(camera.height, max(1, np.ceil(cost / BAND_S))))
-
     def camera(self, c2w: np.ndarray, fov_y: float, aspect: float, scale: float = 1.0):
         """The rasterizer camera for a browser camera (camera-to-world in OpenCV axes, vertical FOV)."""
         from .scene.views import camera_from_pose
@@ -112,23 +106,16 @@ class Scene:
         width, height = max(8, round(width * scale)), max(8, round(height * scale))
         return camera_from_pose(c2w, fov_y, width, height, self.device)
 
-    def frame(self, camera, cancelled=None) -> dict[str, np.ndarray] | None:
-        """Every component of ``camera``. A slow model renders it in row bands (`still_bands`), asking
-        ``cancelled()`` between them; None when it said yes. One band is `render_frame` itself."""
+    def frame(self, camera) -> dict[str, np.ndarray]:
+        """Every component of ``camera`` (`render_frame`), and the cost per pixel it took."""
         from .model.frames import render_frame
 
-        bands = self.still_bands(camera) if cancelled is not None else 1
-        parts = []
-        for rows in np.array_split(np.arange(camera.height), bands):
-            if parts and cancelled():
-                return None
-            band = band_camera(camera, int(rows[0]), len(rows)) if bands > 1 else camera
-            t0 = time.perf_counter()
-            with self.lock:
-                parts.append(render_frame(self.model, band, self.sh_degree, self.backend))
-            spent = (time.perf_counter() - t0) / (band.width * band.height)
-            self.pixel_s = spent if self.pixel_s == 0 else 0.7 * self.pixel_s + 0.3 * spent
-        return parts[0] if len(parts) == 1 else {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        t0 = time.perf_counter()
+        with self.lock:
+            frame = render_frame(self.model, camera, self.sh_degree, self.backend)
+        spent = (time.perf_counter() - t0) / (camera.width * camera.height)
+        self.pixel_s = spent if self.pixel_s == 0 else 0.7 * self.pixel_s + 0.3 * spent
+        return frame
 
 
 def camera_from_view_(view, device, scale: float):
@@ -138,16 +125,6 @@ def camera_from_view_(view, device, scale: float):
     c2w = np.linalg.inv(np.asarray(view.cam_from_world, dtype=np.float64))
     fov = float(2 * np.arctan2(view.height / 2, float(view.K[1][1])))
     return camera_from_pose(c2w, fov, max(8, round(view.width * scale)), max(8, round(view.height * scale)), device)
-
-
-def band_camera(camera, top: int, rows: int):
-    """Rows ``top`` .. ``top + rows`` of ``camera`` as a camera of their own (the principal point moved up):
-    the same rays, so a ray-marched model gives the same pixels."""
-    from dataclasses import replace
-
-    K = camera.K.clone()
-    K[1, 2] -= top
-    return replace(camera, K=K, height=int(rows))
 
 
 def still_size(long_side: int, aspect: float) -> tuple[int, int]:
@@ -205,11 +182,7 @@ class ClientView(threading.Thread):
                 c2w, fov, aspect = self.pose()
                 scene = self.app.scene
                 camera = scene.camera(c2w, fov, aspect, 1.0 if still else scene.moving_scale(aspect))
-                # a still that takes more than a band gives way when the camera moves again
-                frame = scene.frame(camera, (lambda: self.version != version or self.closed.is_set()
-                                             or self.app.stopping.is_set()) if still else None)
-                if frame is None:
-                    continue
+                frame = scene.frame(camera)
             except Exception as exc:  # a closed tab mid-render, or a bug: say it once, keep serving others
                 if not (self.app.stopping.is_set() or self.closed.is_set()):
                     info(f"view: a render failed ({type(exc).__name__}: {exc})")

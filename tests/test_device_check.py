@@ -41,19 +41,23 @@ def _wheel_list() -> tuple[dict[str, str], set[str]]:
 
 def test_the_wheel_list_is_what_the_device_image_lacks():
     """Every runtime dependency of the project (and the cuda extra) is either in the device image or pinned in
-    the list, except open3d (seed runs at `prepare` time) and OpenCV's contrib build (the image's
-    opencv-python-headless is the same cv2 for what the code calls)."""
+    the list, except open3d (seed runs at `prepare` time), OpenCV's contrib build (the image's
+    opencv-python-headless is the same cv2 for what the code calls) and viser (the viewer does not run in the
+    device check, and nothing else imports it)."""
     from packaging.requirements import Requirement
 
     project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
     needed = {_norm(Requirement(r).name) for r in project["dependencies"] + project["optional-dependencies"]["cuda"]}
     pins, image = _wheel_list()
     assert image and pins
-    left_here = {"open3d", "open3d-cpu", "opencv-contrib-python-headless"}
+    left_here = {"open3d", "open3d-cpu", "opencv-contrib-python-headless", "viser"}
     assert needed - image - left_here == set(pins)
     assert "opencv-python-headless" in image  # what stands in for the contrib build there
     source = b"".join(p.read_bytes() for p in REPO.glob("pipelines/**/*.py"))
     assert not any(module in source for module in (b"ximgproc", b"xphoto", b"xfeatures2d", b"cv2.face"))
+    importers = sorted(p.relative_to(REPO).as_posix() for p in REPO.glob("pipelines/**/*.py")
+                       if b"import viser" in p.read_bytes() or b"from viser" in p.read_bytes())
+    assert importers == ["pipelines/view.py"]
 
 
 def _pypi_reachable() -> bool:

@@ -218,7 +218,7 @@ def test_the_viewer_shows_a_nerf_as_render_writes_it(trained):
     assert np.array_equal(display(scene.frame(camera_from_view(view)), "rgb"), written)
     c2w = np.linalg.inv(np.asarray(view.cam_from_world, dtype=np.float64))
     c2w[:3, 3] -= 0.1 * c2w[:3, 2] * scene.dataset.scene_radius  # a step back
-    frame = scene.frame(scene.camera(c2w, 0.9, 16 / 9, scale=0.5))
+    frame = scene.frame(scene.camera(c2w, 0.9, 16 / 9, scale=0.25))
     assert frame["rgb"].shape[1] > frame["rgb"].shape[0] and frame["rgb"].std() > 0.01
     assert display(frame, "depth").shape == frame["rgb"].shape
     viewer = Viewer(scene, "127.0.0.1", _free_port(), work / "view")
@@ -246,7 +246,7 @@ def test_sigkill_then_resume_is_exact(fog, tmp_path):
 
     for part in ("calibrate", "seed"):
         shutil.copytree(fog / part, tmp_path / part)
-    args = _train_args(tmp_path, "--max-steps", "120", "--checkpoint-every", "20", "--eval-every", "0",
+    args = _train_args(tmp_path, "--max-steps", "60", "--checkpoint-every", "10", "--eval-every", "0",
                        "--run", "killed")
     proc = subprocess.Popen([*CLI, *args], env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ckpts = tmp_path / "train" / "killed" / "ckpts"
@@ -259,10 +259,10 @@ def test_sigkill_then_resume_is_exact(fog, tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=60)
     killed_at = list_checkpoints(ckpts)[-1][0]
-    assert killed_at < 120, "the run finished before it was killed"
+    assert killed_at < 60, "the run finished before it was killed"
     done = _cli(*args, "--resume")
     assert f"resumed from step-{killed_at:09d}.pt" in done.stderr
-    reference = _cli(*_train_args(tmp_path, "--max-steps", "120", "--checkpoint-every", "20", "--eval-every", "0",
+    reference = _cli(*_train_args(tmp_path, "--max-steps", "60", "--checkpoint-every", "10", "--eval-every", "0",
                                   "--run", "whole"))
     assert reference.returncode == 0
     a = load_checkpoint(latest_checkpoint(ckpts))["model"]

@@ -67,6 +67,24 @@ def test_the_viewers_frame_is_what_render_writes(trained):  # noqa: F811
         assert (still.width, still.height) == (view.width, view.height)
 
 
+def test_the_moving_size_follows_the_measured_cost(trained):  # noqa: F811
+    """The moving size shrinks with the measured cost per pixel, to MIN_SIDE pixels at least, and is the
+    preview scale for a quick model."""
+    from pipelines.scene.views import camera_from_view
+    from pipelines.view import MIN_SIDE, Scene, ViewConfig
+
+    scene_ = Scene(ViewConfig(work=trained, run_name="hybrid", backend=BACKEND))
+    view = scene_.train_views[0]
+    aspect = view.width / view.height
+    scene_.frame(camera_from_view(view))
+    assert scene_.pixel_s > 0  # measured on every frame
+    scene_.pixel_s = 1.0  # as slow as can be
+    small = scene_.camera(np.eye(4), 1.0, aspect, scene_.moving_scale(aspect))
+    assert min(small.width, small.height) == MIN_SIDE
+    scene_.pixel_s = 1e-12
+    assert scene_.moving_scale(aspect) == scene_.preview_scale
+
+
 def test_the_modes_follow_the_model(trained):  # noqa: F811
     from pipelines.view import Scene, ViewConfig, Viewer
 
