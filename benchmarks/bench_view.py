@@ -85,7 +85,7 @@ def measure(work: Path, run: str, poses: int, preview: float, max_size: int = 0)
     def shown(pose: np.ndarray, still: bool) -> None:
         # as a tab's thread does: the moving size from the model's measured cost
         camera = scene.camera(pose, fov, aspect, 1.0 if still else scene.moving_scale(aspect))
-        frame = scene.frame(camera)
+        frame = scene.frame(camera, measure=still)
         encode(display(frame, "rgb", 1.0), JPEG_QUALITY[int(still)])
 
     still = scene.camera(c2w, fov, aspect)

@@ -86,9 +86,9 @@ class Scene:
         self.max_size = int(cfg.max_size) or max(int(first.width), int(first.height))
         self.preview_scale = float(cfg.preview_scale)
         self.lock = threading.Lock()  # one render at a time: the CPU renderer uses every core
-        # seconds per pixel of a frame, measured on every render (a NeRF on the CPU costs ~10^4 times a splat)
-        self.pixel_s = 0.0
-        self.frame(camera_from_view_(first, self.device, 0.25))
+        # seconds per pixel of a frame, measured on every still (a NeRF on the CPU costs ~10^4 times a splat)
+        self.pixel_s, self.guessed = 0.0, True
+        self.frame(camera_from_view_(first, self.device, 0.25), measure=True)  # a guess, until the first still
 
     def moving_scale(self, aspect: float) -> float:
         """Side scale of a moving frame: ``preview_scale``, or less where the model is too slow for
@@ -106,15 +106,20 @@ class Scene:
         width, height = max(8, round(width * scale)), max(8, round(height * scale))
         return camera_from_pose(c2w, fov_y, width, height, self.device)
 
-    def frame(self, camera) -> dict[str, np.ndarray]:
-        """Every component of ``camera`` (`render_frame`), and the cost per pixel it took."""
+    def frame(self, camera, measure: bool = False) -> dict[str, np.ndarray]:
+        """Every component of ``camera`` (`render_frame`); with ``measure``, its cost per pixel updates
+        the estimate. Only large frames measure: a small one's fixed costs would inflate the estimate,
+        which would shrink the moving frames, which would inflate it more."""
         from .model.frames import render_frame
 
         t0 = time.perf_counter()
         with self.lock:
             frame = render_frame(self.model, camera, self.sh_degree, self.backend)
-        spent = (time.perf_counter() - t0) / (camera.width * camera.height)
-        self.pixel_s = spent if self.pixel_s == 0 else 0.7 * self.pixel_s + 0.3 * spent
+        if measure:
+            spent = (time.perf_counter() - t0) / (camera.width * camera.height)
+            # the start-up frame's guess is replaced by the first still, later stills are averaged in
+            self.pixel_s = spent if self.guessed else 0.7 * self.pixel_s + 0.3 * spent
+            self.guessed = camera.width * camera.height < 0.2 * np.prod(still_size(self.max_size, 4 / 3))
         return frame
 
 
@@ -182,7 +187,7 @@ class ClientView(threading.Thread):
                 c2w, fov, aspect = self.pose()
                 scene = self.app.scene
                 camera = scene.camera(c2w, fov, aspect, 1.0 if still else scene.moving_scale(aspect))
-                frame = scene.frame(camera)
+                frame = scene.frame(camera, measure=still)
             except Exception as exc:  # a closed tab mid-render, or a bug: say it once, keep serving others
                 if not (self.app.stopping.is_set() or self.closed.is_set()):
                     info(f"view: a render failed ({type(exc).__name__}: {exc})")

@@ -76,8 +76,9 @@ def test_the_moving_size_follows_the_measured_cost(trained):  # noqa: F811
     scene_ = Scene(ViewConfig(work=trained, run_name="hybrid", backend=BACKEND))
     view = scene_.train_views[0]
     aspect = view.width / view.height
-    scene_.frame(camera_from_view(view))
-    assert scene_.pixel_s > 0  # measured on every frame
+    before = scene_.pixel_s
+    scene_.frame(camera_from_view(view), measure=True)
+    assert before > 0 and scene_.pixel_s > 0 and scene_.pixel_s != before  # measured on the stills
     scene_.pixel_s = 1.0  # as slow as can be
     small = scene_.camera(np.eye(4), 1.0, aspect, scene_.moving_scale(aspect))
     assert min(small.width, small.height) == MIN_SIDE
