@@ -2,7 +2,8 @@
 
 The server renders with the project's own renderer (`model.frames.render_frame`, the function `render`
 writes its images with), so every model can be looked at: 3dgs, hybrid, full, nerf. Each browser tab gets
-a render thread. While its camera moves, it renders at ``preview_scale`` of the still size; once the camera
+a render thread. While its camera moves, it renders at ``preview_scale`` of the still size, or smaller
+where the stills' measured cost per pixel says that size would fall under MOVING_FPS; once the camera
 has rested for ``SETTLE_S`` it renders the still. A change of mode or of the medium slider only recomposes
 the last frame (no new render). The still's long side is that of the training photos unless
 ``max_size`` says otherwise, and its shape follows the browser's canvas.
