@@ -71,15 +71,14 @@ def encode(image: np.ndarray, quality: int) -> int:
 
 def measure(work: Path, run: str, poses: int, preview: float, max_size: int = 0) -> dict:
     from pipelines.model.frames import display
-    from pipelines.scene.views import camera_from_view
+    from pipelines.scene.views import camera_from_view, view_pose
     from pipelines.view import JPEG_QUALITY, Scene, ViewConfig
 
     t0 = time.perf_counter()  # loading includes the viewer's first, cost-measuring render
     scene = Scene(ViewConfig(work=work, run_name=run, backend="cpu", preview_scale=preview, max_size=max_size))
     load_s = time.perf_counter() - t0
     view = scene.train_views[0]
-    c2w = np.linalg.inv(np.asarray(view.cam_from_world, dtype=np.float64))
-    fov = float(2 * np.arctan2(view.height / 2, float(view.K[1][1])))
+    c2w, fov = view_pose(view)
     aspect = view.width / view.height
 
     def shown(pose: np.ndarray, still: bool) -> None:

@@ -158,11 +158,10 @@ def _render_all(cfg: RenderConfig, run_dir: Path, device: torch.device, ctx: Sta
     if "video" in ctx.extra:
         info(f"render: video of {ctx.extra['video']['frames']} frames ({cfg.path}) at "
              f"{ctx.extra['video']['render_fps'] or 0:.1f} FPS")
-    info(f"render: images in {cfg.split}/{{rgb,clean,medium,depth,depth_color,transmission,alpha}}/"
-         f"{', point_cloud.ply, cameras.json' if ply is not None else ''}"
-         f"{', medium.npz, clean_scene.json' if grid is not None and ply is not None else ''}"
-         f"{', medium.npz' if grid is not None and ply is None else ''}"
-         f"{', video.mp4' if 'video' in ctx.outputs else ''} → {Path(cfg.work) / 'render' / cfg.run_name}")
+    files = "".join(f", {ctx.outputs[key]}" for key in ("point_cloud", "cameras", "medium", "clean_scene", "video")
+                    if key in ctx.outputs)
+    info(f"render: images in {cfg.split}/{{rgb,clean,medium,depth,depth_color,transmission,alpha}}/{files} → "
+         f"{Path(cfg.work) / 'render' / cfg.run_name}")
 
 
 def _render_view(model, view, sh_degree: int, backend: str, device: torch.device) -> dict[str, np.ndarray]:

@@ -15,7 +15,6 @@ SfM points. "Save view" writes every mode of the current view at the still size 
 
 from __future__ import annotations
 
-import json
 import signal
 import socket
 import threading
@@ -70,6 +69,7 @@ class Scene:
 
     def __init__(self, cfg: ViewConfig):
         from .model.registry import get_spec
+        from .scene.views import camera_from_pose, view_pose
         from .train.config import sh_degree_at, training_device
         from .train.runs import find_run, load_run
 
@@ -89,7 +89,9 @@ class Scene:
         self.lock = threading.Lock()  # one render at a time: the CPU renderer uses every core
         # seconds per pixel of a frame, measured on every still (a NeRF on the CPU costs ~10^4 times a splat)
         self.pixel_s, self.guessed = 0.0, True
-        self.frame(camera_from_view_(first, self.device, 0.25), measure=True)  # a guess, until the first still
+        # a guess at the cost, from a quarter-size render of the first photo's view, until the first still
+        quarter = (max(8, round(first.width / 4)), max(8, round(first.height / 4)))
+        self.frame(camera_from_pose(*view_pose(first), *quarter, self.device), measure=True)
 
     def moving_scale(self, aspect: float) -> float:
         """Side scale of a moving frame: ``preview_scale``, or less where the model is too slow for
@@ -122,15 +124,6 @@ class Scene:
             self.pixel_s = spent if self.guessed else 0.7 * self.pixel_s + 0.3 * spent
             self.guessed = camera.width * camera.height < 0.2 * np.prod(still_size(self.max_size, 4 / 3))
         return frame
-
-
-def camera_from_view_(view, device, scale: float):
-    """A training camera at ``scale`` of its size (same field of view), for the cost estimate."""
-    from .scene.views import camera_from_pose
-
-    c2w = np.linalg.inv(np.asarray(view.cam_from_world, dtype=np.float64))
-    fov = float(2 * np.arctan2(view.height / 2, float(view.K[1][1])))
-    return camera_from_pose(c2w, fov, max(8, round(view.width * scale)), max(8, round(view.height * scale)), device)
 
 
 def still_size(long_side: int, aspect: float) -> tuple[int, int]:
@@ -260,12 +253,12 @@ class Viewer:
         from viser.transforms import SO3
 
         from .io.images import read_image
+        from .scene.views import view_pose
 
         handles = []
         radius = float(self.scene.dataset.scene_radius)
         for view in self.scene.train_views:
-            c2w = np.linalg.inv(np.asarray(view.cam_from_world, dtype=np.float64))
-            fov = 2 * np.arctan2(view.height / 2, float(view.K[1][1]))
+            c2w, fov = view_pose(view)
             photo = self.scene.dataset.root / "images" / view.name
             thumb = _thumbnail(read_image(photo)) if photo.is_file() else None
             frustum = self.server.scene.add_camera_frustum(
@@ -286,10 +279,11 @@ class Viewer:
                                                  point_size=0.006 * float(self.scene.dataset.scene_radius))
 
     def _connect(self, client) -> None:
-        view = self.scene.train_views[0]
-        c2w = np.linalg.inv(np.asarray(view.cam_from_world, dtype=np.float64))
+        from .scene.views import view_pose
+
+        c2w, fov = view_pose(self.scene.train_views[0])
         client.camera.up_direction = -c2w[:3, 1]  # the first photo's up
-        self._jump(client, c2w, 2 * np.arctan2(view.height / 2, float(view.K[1][1])), 0)
+        self._jump(client, c2w, fov, 0)
         worker = ClientView(self, client)
         self.clients[client.client_id] = worker
         worker.start()
@@ -357,7 +351,7 @@ def save_frame(out_dir: Path, name: str, frame: dict[str, np.ndarray], mode: str
                c2w: np.ndarray, fov: float, aspect: float) -> Path:
     """Every mode of one frame as PNG (depth also as float32 .npy) and the camera as JSON, in a folder that
     appears whole (written beside it, then renamed)."""
-    from .common.atomic import new_staging_dir, replace_dir
+    from .common.atomic import new_staging_dir, replace_dir, write_json
     from .io import maps
     from .model.frames import MODES, display
 
@@ -373,7 +367,7 @@ def save_frame(out_dir: Path, name: str, frame: dict[str, np.ndarray], mode: str
               "width": width, "height": height, "fov_y_rad": fov, "aspect": aspect,
               "camera_to_world": np.asarray(c2w).tolist(), "axes": "OpenCV (x right, y down, z forward)",
               "depth_range": list(scene.depth_range)}
-    (staging / "camera.json").write_text(json.dumps(record, indent=2) + "\n")
+    write_json(staging / "camera.json", record)
     replace_dir(staging, target)
     return target
 

@@ -210,6 +210,8 @@ def test_the_viewer_shows_a_nerf_as_render_writes_it(trained):
     from pipelines.scene.views import camera_from_view
     from pipelines.view import Scene, ViewConfig, Viewer
 
+    from .test_view import _free_port
+
     work = trained.parent.parent
     _cli("render", str(work), "--run", "nerf", "--path", "none", "--backend", "cpu")  # skipped when up to date
     scene = Scene(ViewConfig(work=work, run_name="nerf", backend="cpu"))
@@ -226,14 +228,6 @@ def test_the_viewer_shows_a_nerf_as_render_writes_it(trained):
         assert viewer.mode.options == ("rgb", "depth") and viewer.blend.disabled
     finally:
         viewer.stop()
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 def test_options_of_nerf_refused_for_other_models(fog):

@@ -41,7 +41,7 @@ def test_the_viewers_frame_is_what_render_writes(trained):  # noqa: F811
     from pipelines.model.frames import display
     from pipelines.render import RenderConfig
     from pipelines.render import run as render
-    from pipelines.scene.views import camera_from_pose, camera_from_view
+    from pipelines.scene.views import camera_from_pose, camera_from_view, view_pose
     from pipelines.view import Scene, ViewConfig
 
     out = render(RenderConfig(work=trained, run_name="hybrid", split="train", path="none", medium_resolution=4,
@@ -56,8 +56,7 @@ def test_the_viewers_frame_is_what_render_writes(trained):  # noqa: F811
         assert np.array_equal(frame["depth"], np.load(out / "train" / "depth" / f"{stem}.npy"))
         assert np.array_equal(frame["transmission"], np.load(out / "train" / "transmission" / f"{stem}.npy"))
 
-        c2w = np.linalg.inv(np.asarray(view.cam_from_world, dtype=np.float64))
-        fov = 2 * np.arctan2(view.height / 2, float(view.K[1][1]))
+        c2w, fov = view_pose(view)
         posed = camera_from_pose(c2w, fov, view.width, view.height)
         exact = camera_from_view(view)
         assert torch.allclose(posed.viewmat, exact.viewmat, atol=1e-5)

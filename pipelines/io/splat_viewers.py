@@ -14,18 +14,11 @@ background colour shows the clean scene; ``clean_scene.json`` records the colour
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
-from ..common.atomic import atomic_path
-
-
-def _write_json(path: Path, value) -> Path:
-    with atomic_path(Path(path)) as tmp:
-        Path(tmp).write_text(json.dumps(value, indent=1) + "\n", encoding="utf-8")
-    return Path(path)
+from ..common.atomic import write_json
 
 
 def camera_records(views) -> list[dict]:
@@ -42,7 +35,7 @@ def camera_records(views) -> list[dict]:
 
 
 def write_cameras_json(path: Path, views) -> Path:
-    return _write_json(path, camera_records(views))
+    return write_json(path, camera_records(views))
 
 
 def world_up(views) -> np.ndarray:
@@ -55,7 +48,7 @@ def world_up(views) -> np.ndarray:
 def write_clean_scene(path: Path, ply_name: str, background: np.ndarray, sh_degree: int, views) -> Path:
     sky = np.clip(np.asarray(background, dtype=np.float64).reshape(3), 0.0, 1.0)
     rgb8 = [int(round(255 * c)) for c in sky]
-    return _write_json(path, {
+    return write_json(path, {
         "ply": ply_name,
         "colours": "clean (the medium removed): draw the PLY over background_rgb",
         "background_rgb": sky.tolist(),

@@ -63,6 +63,13 @@ class DeviceImages:
         return out
 
 
+def view_pose(view) -> tuple[np.ndarray, float]:
+    """(camera-to-world [4, 4] in OpenCV axes, vertical field of view in radians) of a dataset `View`: what a
+    viewer's camera is given as, and what `camera_from_pose` takes back."""
+    c2w = np.linalg.inv(np.asarray(view.cam_from_world, dtype=np.float64))
+    return c2w, float(2 * np.arctan2(view.height / 2, float(np.asarray(view.K)[1, 1])))
+
+
 def camera_from_pose(c2w: np.ndarray, fov_y: float, width: int, height: int,
                      device: torch.device | str = "cpu") -> Camera:
     """A pinhole camera from a camera-to-world pose (OpenCV axes, as a viewer's camera) and a vertical field
