@@ -1,25 +1,35 @@
-"""Does the medium come off scenes nobody tuned it on? A sweep of synthetic scenes made with other settings
-than the samples, 3dgs against hybrid on each, and the oracle.
+"""Does the medium come off scenes nobody tuned it on? Three families of scenes, 3dgs against hybrid on each,
+the oracle and the ceiling, median and worst per family.
 
-    .venv/bin/python benchmarks/bench_generalize.py                      # the sweep (~30 min on 2 cores)
+    .venv/bin/python benchmarks/bench_generalize.py --ceiling              # every family (~3 h on 2 cores)
+    .venv/bin/python benchmarks/bench_generalize.py --families mitsuba,real --models hybrid --reuse 3dgs,ceiling
     .venv/bin/python benchmarks/bench_generalize.py --scenes fog-dark-sky,water-murky --models hybrid
     .venv/bin/python benchmarks/bench_generalize.py --full              # the record: 320×240, 30 views, 3000 steps
     .venv/bin/python benchmarks/bench_generalize.py --train-args "--medium-tv 0"   # a change, on every scene
 
-The scenes (`SCENES`) cover what users meet: fog from light (extinction 0.03 at the ground) to dense (0.2),
-homogeneous and height-dependent (scale height 1 to 5), sun in-scatter from none to strong with
-Henyey–Greenstein g from 0.3 to 0.8, a sky with its own clean radiance and one with none, cameras near and
-far so that the ground runs from near to about 3× the object distance, water from clear to murky with
-several β_D / β_B / veiling lights, clear air, sensor noise and other seeds. Each is made once with `synth`
-(`--inscatter`, so that the oracle can invert its photos) and cached under ``--cache`` with its poses
-imported and seeded; changed settings make it again.
+A setting tuned on the scenes of one renderer is tuned to that renderer, so every default is judged on
+three families at once (``FAMILY``):
+
+- ``synth``: this project's own ray caster (`synth`): fog from light (extinction 0.03 at the ground) to
+  dense (0.2), homogeneous and height-dependent (scale height 1 to 5), sun in-scatter from none to strong
+  with Henyey–Greenstein g from 0.3 to 0.8, a sky with its own clean radiance and one with none, cameras
+  near and far, water from clear to murky, clear air, sensor noise and other seeds;
+- ``mitsuba``: the same objects rendered by Mitsuba 3's volumetric path tracer (`synth --renderer
+  mitsuba`: multiple scattering, HG phase, a directional sun and a sky, fog homogeneous and graded, water
+  lit from above), an independent renderer's physics, none of whose light transport the model shares;
+- ``real``: real photos of a clear capture (``../shared/data/beer``, 71 photos, its COLMAP model imported)
+  under a known medium (`synth --over`, with the depth of a 3dgs run trained once on all of them).
+
+Each scene is made once and cached under ``--cache`` with its poses imported and seeded; changed
+settings make it again (the real family's capture and its depth run are cached too).
 
 For every scene each model trains with the same poses, steps and seed (``--force``: the code may have
 changed since the cached run) and is scored by `eval --gt`: test PSNR on the foggy photos, clean PSNR on the
-surfaces (pixels whose true depth is finite), depth AbsRel, the airlight (veiling light) error, training
-time. The oracle is the test photos inverted with the true medium, (I − S) / t, scored the same way: what a
-perfect method could recover from those 8-bit photos. One JSON line per scene, then one summary line per
-kind of scene (median and worst) with the goals of issue 21 checked.
+surfaces (pixels whose true depth is finite) and on the surfaces the photos still show (true
+transmission above 0.3), depth AbsRel, the airlight (veiling light) error, training time. The oracle is
+the test photos inverted with the true medium, (I − S) / t, scored the same way: what a perfect method
+could recover from those 8-bit photos. One JSON line per scene, then one summary line per family and kind
+of scene (median and worst) with the goals of issue 33 checked.
 
 ``--ceiling`` also trains 3dgs on the scene's clean images (gt/clean, the same poses, seed points, steps and
 seed) and scores it the same way: what this backbone reproduces of the clean image when it has no medium to
@@ -68,6 +78,50 @@ SCENES: dict[str, tuple[str, dict[str, object]]] = {
     "clear": ("clear", {}),
     "clear-far": ("clear", {"orbit-radius": 8.5, "ground-half": 16.0, "seed": 4}),
 }
+# Mitsuba 3 (synth --renderer mitsuba): the airlight, the veil and the sun's in-scatter come out of the
+# albedo, the phase function and the lights. Fog: sky light from every direction and a sun; water: light
+# from above only (a down-welling surface and a sun near the zenith), the sides of the water dark.
+MITSUBA = {"renderer": "mitsuba", "spp": 256}
+WATER_LIGHT = {"sun-dir": "0.15,0.2,0.97", "sun-color": "0.9,0.95,0.95", "sky": "1.2,1.3,1.3"}
+SCENES.update({
+    "mi-fog-light": ("fog", {**MITSUBA, "density": 0.03, "sun-color": "1.2,1.15,1.05", "sky": "0.7,0.8,0.95"}),
+    "mi-fog-overcast": ("fog", {**MITSUBA, "density": 0.1, "sun-color": "0,0,0", "sky": "1.0,1.0,1.02"}),
+    "mi-fog-dense": ("fog", {**MITSUBA, "density": 0.2, "sun-color": "0.8,0.78,0.75", "sky": "0.8,0.85,0.9"}),
+    "mi-fog-graded": ("fog", {**MITSUBA, "density": 0.15, "height-scale": 2.5, "sun-color": "1.3,1.25,1.15",
+                              "sky": "0.6,0.7,0.85"}),
+    # like the hidden scene that failed: graded fog, a sun ahead of the cameras, a sky of no radiance
+    "mi-fog-dark-sky": ("fog", {**MITSUBA, "density": 0.12, "height-scale": 2.5, "sun-dir": "0,0.8,0.6",
+                                "sun-color": "2.2,2.1,2.0", "sky": "0,0,0", "ground-half": 14.0}),
+    "mi-fog-low-sun": ("fog", {**MITSUBA, "density": 0.08, "hg-g": 0.85, "sun-dir": "0.2,0.9,0.4",
+                               "sun-color": "2.0,1.85,1.6", "sky": "0.45,0.55,0.7", "albedo": "0.95,0.95,0.95"}),
+    "mi-water-clear": ("water", {**MITSUBA, **WATER_LIGHT, "beta-d": "0.12,0.06,0.05", "albedo": "0.6,0.8,0.85"}),
+    "mi-water-murky": ("water", {**MITSUBA, **WATER_LIGHT, "beta-d": "0.5,0.25,0.2", "albedo": "0.7,0.85,0.85"}),
+    "mi-water-green": ("water", {**MITSUBA, **WATER_LIGHT, "beta-d": "0.3,0.12,0.1", "albedo": "0.5,0.85,0.7"}),
+    "mi-water-far": ("water", {**MITSUBA, **WATER_LIGHT, "beta-d": "0.2,0.09,0.07", "albedo": "0.6,0.8,0.8",
+                               "orbit-radius": 8.0, "ground-half": 16.0, "seed": 1}),
+})
+# Real photos under a known medium (synth --over): the capture, the medium, how many of its photos
+REAL = {"capture": "beer", "views": 20}
+SCENES.update({
+    "real-fog": ("fog", {**REAL, "preset": "fog", "transmission": 0.35, "airlight": "0.8,0.8,0.84",
+                         "noise-std": 0.005}),
+    "real-fog-dense": ("fog", {**REAL, "preset": "fog", "transmission": 0.2, "airlight": "0.7,0.72,0.75",
+                               "noise-std": 0.005, "noise-seed": 1}),
+    "real-water": ("water", {**REAL, "preset": "underwater", "transmission": 0.35, "beta-d": "0.3,0.12,0.08",
+                             "beta-b": "0.25,0.11,0.07", "veil": "0.05,0.35,0.45", "noise-std": 0.005}),
+})
+FAMILIES = ("synth", "mitsuba", "real")
+
+
+def family(name: str) -> str:
+    options = SCENES[name][1]
+    return "real" if "capture" in options else "mitsuba" if options.get("renderer") == "mitsuba" else "synth"
+
+
+# the captures the real family is made from: their photos, COLMAP model, and the depth run's settings
+CAPTURES = {"beer": {"images": REPO.parent / "shared" / "data" / "beer" / "images",
+                     "sparse": REPO.parent / "shared" / "data" / "beer" / "sparse" / "0",
+                     "downscale": 4, "steps": 3000}}
 MODES = {  # views, size, steps
     "sweep": (20, "160x120", 1000),
     "full": (30, "320x240", 3000),
@@ -79,14 +133,33 @@ def _cli(*args: str, quiet: bool = True) -> None:
     subprocess.run([*CLI, *(["-q"] if quiet else []), *args], cwd=REPO, check=True)
 
 
+def make_capture(cache: Path, name: str) -> Path:
+    """The workspace of a clear capture (its COLMAP model imported, seeded) with a 3dgs run "depth"
+    trained on every photo: what synth --over lays a medium on. Made once."""
+    spec = CAPTURES[name]
+    if not Path(spec["images"]).is_dir():
+        raise SystemExit(f"bench_generalize: the real family needs {spec['images']} (../shared/data)")
+    work = cache / f"capture-{name}"
+    _cli("calibrate", str(spec["images"]), "-o", str(work), "--colmap", str(spec["sparse"]))
+    _cli("seed", str(work))
+    _cli("train", str(work), "--model", "3dgs", "--run", "depth", "--max-steps", str(spec["steps"]), "--seed", "0",
+         "--downscale", str(spec["downscale"]), "--eval-every", "0", "--checkpoint-every", str(spec["steps"]))
+    return work
+
+
 def make_scene(cache: Path, name: str, mode: str, more: dict[str, object] | None = None) -> tuple[Path, Path]:
     """(scene folder, its workspace with calibrate and seed done), made once per settings; ``more``: synth
     options on top of the scene's own (e.g. exposure-jitter)."""
     kind, options = SCENES[name]
     views, size, _ = MODES[mode]
     options = {**options, **(more or {})}
-    args = ["--preset", PRESET[kind], "--views", str(views), "--size", size, "--gt", "test", "--inscatter",
-            *(part for key, value in options.items() for part in (f"--{key}", str(value)))]
+    if "capture" in options:  # real photos: the capture's size and the views the scene names
+        capture = make_capture(cache, str(options.pop("capture")))
+        args = ["--over", str(capture), "--run", "depth", "--gt", "test", "--inscatter",
+                *(part for key, value in options.items() for part in (f"--{key}", str(value)))]
+    else:
+        args = ["--preset", PRESET[kind], "--views", str(views), "--size", size, "--gt", "test", "--inscatter",
+                *(part for key, value in options.items() for part in (f"--{key}", str(value)))]
     digest = hashlib.sha256(" ".join(args).encode()).hexdigest()[:10]
     scene, work = cache / f"{name}-{mode}-{digest}" / "scene", cache / f"{name}-{mode}-{digest}" / "work"
     if not (scene / "metadata.json").exists():
@@ -115,7 +188,7 @@ def train_and_score(scene: Path, work: Path, kind: str, model: str, steps: int, 
     metrics = json.loads((work / "eval" / model / "metrics.json").read_text())
     manifest = json.loads((work / "train" / model / "manifest.json").read_text())
     return {"test_psnr": metrics.get("psnr"), "clean_surfaces": metrics.get("gt_clean_psnr_surfaces"),
-            "clean": metrics.get("gt_clean_psnr"), "absrel": metrics.get("gt_depth_absrel"),
+            "clean_seen": metrics.get("gt_clean_psnr_seen"), "clean": metrics.get("gt_clean_psnr"), "absrel": metrics.get("gt_depth_absrel"),
             "airlight_err": metrics.get("airlight_err"),
             "airlight_err_effective": metrics.get("airlight_err_effective"), "oracle_surfaces": metrics.get("gt_oracle_psnr_surfaces"),
             "train_s": manifest["result"]["train_s"], "wall_s": round(wall, 1),
@@ -127,7 +200,7 @@ def _round(value):
 
 
 def scene_line(name: str, kind: str, rows: dict[str, dict]) -> dict[str, object]:
-    line: dict[str, object] = {"bench": "generalize", "scene": name, "kind": kind,
+    line: dict[str, object] = {"bench": "generalize", "scene": name, "family": family(name), "kind": kind,
                                "settings": SCENES[name][1], **{m: {k: _round(v) for k, v in r.items()}
                                                                for m, r in rows.items()}}
     base, hyb = rows.get("3dgs"), rows.get("hybrid")
@@ -137,6 +210,8 @@ def scene_line(name: str, kind: str, rows: dict[str, dict]) -> dict[str, object]
     line["oracle_surfaces"] = _round(oracle)
     if base and hyb:
         line["clean_gain"] = _round(hyb["clean_surfaces"] - base["clean_surfaces"])
+        if hyb.get("clean_seen") is not None and base.get("clean_seen") is not None:
+            line["clean_gain_seen"] = _round(hyb["clean_seen"] - base["clean_seen"])
         line["test_psnr_diff"] = _round(hyb["test_psnr"] - base["test_psnr"])
         line["absrel_better"] = hyb["absrel"] is not None and base["absrel"] is not None and \
             hyb["absrel"] < base["absrel"]
@@ -149,15 +224,20 @@ def scene_line(name: str, kind: str, rows: dict[str, dict]) -> dict[str, object]
             line["oracle_to_ceiling"] = _round(oracle - ceiling["clean_surfaces"])
         if hyb:
             line["ceiling_gap"] = _round(ceiling["clean_surfaces"] - hyb["clean_surfaces"])
+            if hyb.get("clean_seen") is not None and ceiling.get("clean_seen") is not None:
+                line["ceiling_gap_seen"] = _round(ceiling["clean_seen"] - hyb["clean_seen"])
     return line
 
 
-GOALS = {"fog": 6.0, "water": 5.0}  # median clean gain on the surfaces, hybrid against 3dgs (dB)
+GOALS = {"fog": 5.0, "water": 5.0}  # issue 33: median clean gain on the surfaces, hybrid against 3dgs (dB) ...
+WORST_GAIN = 2.0  # ... at least this in every scene
+CEILING_SEEN = 2.0  # the median scene within this of the ceiling where the true transmission exceeds 0.3
 
 
-def summary(kind: str, lines: list[dict]) -> dict[str, object]:
-    """Median and worst of a kind of scene, and the goals of issue 21 checked."""
-    out: dict[str, object] = {"bench": "generalize_summary", "kind": kind, "scenes": len(lines)}
+def summary(kind: str, lines: list[dict], family_name: str | None = None) -> dict[str, object]:
+    """Median and worst of one kind of scene of one family, and the goals of issue 33 checked."""
+    out: dict[str, object] = {"bench": "generalize_summary", "family": family_name, "kind": kind,
+                              "scenes": len(lines)}
 
     def stat(key: str, sub: str | None = None):
         values = [(l[sub][key] if sub else l[key]) for l in lines if (l.get(sub, {}) if sub else l).get(key) is not None]
@@ -167,6 +247,9 @@ def summary(kind: str, lines: list[dict]) -> dict[str, object]:
     if gains:
         out.update(clean_gain_median=_round(statistics.median(gains)), clean_gain_worst=_round(min(gains)),
                    worst_scene=min(lines, key=lambda l: l.get("clean_gain", 1e9))["scene"])
+    seen = stat("clean_gain_seen")
+    if seen:
+        out.update(clean_gain_seen_median=_round(statistics.median(seen)), clean_gain_seen_worst=_round(min(seen)))
     diffs = stat("test_psnr_diff")
     if diffs:
         out.update(test_psnr_diff_worst=_round(min(diffs)), test_psnr_diff_median=_round(statistics.median(diffs)))
@@ -183,7 +266,7 @@ def summary(kind: str, lines: list[dict]) -> dict[str, object]:
     gaps = stat("oracle_gap")
     if gaps:
         out["oracle_gap_median"] = _round(statistics.median(gaps))
-    for key in ("oracle_to_ceiling", "ceiling_gap"):
+    for key in ("oracle_to_ceiling", "ceiling_gap", "ceiling_gap_seen"):
         values = stat(key)
         if values:
             out[f"{key}_median"], out[f"{key}_worst"] = _round(statistics.median(values)), _round(max(values))
@@ -192,16 +275,15 @@ def summary(kind: str, lines: list[dict]) -> dict[str, object]:
         out["step_time_ratio_median"] = _round(statistics.median(ratios))
     goals: dict[str, bool] = {}
     if kind in GOALS and gains:
-        goals["median_gain"] = statistics.median(gains) >= GOALS[kind]
-        goals["worst_gain_3db"] = min(gains) >= 3.0
+        goals["median_gain_5db"] = statistics.median(gains) >= GOALS[kind]
+        goals["worst_gain_2db"] = min(gains) >= WORST_GAIN
+    gaps_seen = stat("ceiling_gap_seen")
+    if kind in GOALS and gaps_seen:
+        goals["seen_within_2db_of_ceiling"] = statistics.median(gaps_seen) <= CEILING_SEEN
     if diffs:
         goals["test_psnr_within_0.3"] = min(diffs) >= -0.3
-    if kind != "clear" and errors:
-        goals["airlight_median_0.05"] = statistics.median(errors) <= 0.05
-    if better:
+    if better and kind != "clear":
         goals["absrel_below_3dgs_everywhere"] = all(better)
-    if kind == "fog" and gaps:
-        goals["oracle_gap_median_below_8db"] = statistics.median(gaps) < 8.0
     out["goals"] = goals
     return out
 
@@ -210,21 +292,26 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cache", type=Path, default=REPO / "work" / "generalize",
                         help="where the scenes and their workspaces are kept [work/generalize]")
-    parser.add_argument("--scenes", default=",".join(SCENES), help="comma-separated scene names [all]")
+    parser.add_argument("--families", default=",".join(FAMILIES), help=f"comma-separated families [{','.join(FAMILIES)}]")
+    parser.add_argument("--scenes", default=None, help="comma-separated scene names [every scene of --families]")
     parser.add_argument("--models", default="3dgs,hybrid")
     parser.add_argument("--full", action="store_true", help="320×240, 30 views, 3000 steps (the record)")
     parser.add_argument("--steps", type=int, default=None, help="training steps [1000; --full: 3000]")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--train-args", default="", help="more train options for the models with a medium")
     parser.add_argument("--reuse", default="", help="models whose finished runs are kept when up to date "
-                                                    "(e.g. 3dgs while changing only the medium)")
+                                                    "(e.g. 3dgs,ceiling while changing only the medium)")
     parser.add_argument("--ceiling", action="store_true", help="also train 3dgs on the clean images (gt/clean): "
                                                                    "the backbone's own limit, beside the oracle")
     parser.add_argument("--out", type=Path, default=None, help="also append the JSON lines to this file")
     args = parser.parse_args()
     mode = "full" if args.full else "sweep"
     steps = args.steps or MODES[mode][2]
-    names = [n for n in args.scenes.split(",") if n]
+    families = [f for f in args.families.split(",") if f]
+    if any(f not in FAMILIES for f in families):
+        parser.error(f"unknown family in {args.families!r}; choose from {', '.join(FAMILIES)}")
+    names = ([n for n in args.scenes.split(",") if n] if args.scenes else
+             [n for n in SCENES if family(n) in families])
     unknown = [n for n in names if n not in SCENES]
     if unknown:
         parser.error(f"unknown scene(s) {', '.join(unknown)}; choose from {', '.join(SCENES)}")
@@ -245,10 +332,11 @@ def main() -> None:
         line = scene_line(name, kind, rows)
         lines.append(line)
         _emit(line, args.out)
-    for kind in ("fog", "water", "clear"):
-        chosen = [l for l in lines if l["kind"] == kind]
-        if chosen:
-            _emit(summary(kind, chosen), args.out)
+    for fam in FAMILIES:
+        for kind in ("fog", "water", "clear"):
+            chosen = [l for l in lines if l["kind"] == kind and l["family"] == fam]
+            if chosen:
+                _emit(summary(kind, chosen, fam), args.out)
     _emit({"bench": "generalize_run", "mode": mode, "steps": steps, "scenes": len(lines), "models": models,
            "ceiling": args.ceiling, "train_args": args.train_args, "wall_min": round((time.perf_counter() - t0) / 60, 1)}, args.out)
 

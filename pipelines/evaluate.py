@@ -6,7 +6,8 @@ Writes ``WORK/eval/<run>/``::
                     affine colour fit per test view: what exposure and white balance cannot explain),
                     delta_psnr, psnr_std,
                     color_var, depth_var, anchors; with ground truth gt_clean_psnr, gt_clean_ssim,
-                    gt_clean_psnr_surfaces, gt_depth_absrel, gt_depth_fraction, airlight_err (and for fog,
+                    gt_clean_psnr_surfaces, gt_clean_psnr_seen (the surfaces whose true transmission exceeds
+                    0.3), gt_depth_absrel, gt_depth_fraction, airlight_err (and for fog,
                     airlight_err_effective: against the veil the photos show, sun included)
     per_view.json   the image metrics of each test view
     report.html     metric table, plots, training curves and an image grid per test view (opens offline)
@@ -24,7 +25,9 @@ back-projected to 3-D, the mean squared distance from their centroid over scene-
 the camera centres' radius around their mean). "At x's pixel" is the pixel that contains the track
 element. Ground truth (``--gt`` or ``gt/`` beside the photos, the layout `synth` writes): Ĵ against
 gt/clean over the whole image (and, as a diagnostic, over the pixels whose true depth is finite: the
-clean colour of the sky cannot be seen through a thick medium), depth AbsRel over the pixels where the
+clean colour of the sky cannot be seen through a thick medium; and over the surface pixels whose true
+transmittance, averaged over the channels, exceeds ``SEEN_TRANSMISSION``: where the photos still hold the
+scene, so that what a model recovers is not mixed with what no photo shows), depth AbsRel over the pixels where the
 truth is finite and the render hit something (with the fraction of such pixels), and ‖Â − A‖₂ for models
 that report an airlight. In fog, also ‖Â − A_eff‖₂, A_eff the veil the test photos show
 (`metrics.groundtruth.effective_airlight`: the least-squares A of the true in-scatter against 1 − t), which
@@ -48,8 +51,10 @@ from .common.stage import StageContext, run_stage
 from .common.workspace import default_gt_dir
 
 PSNR_CAP = 100.0  # dB: the PSNR of an MSE of 1e-10 and below
+SEEN_TRANSMISSION = 0.3  # gt_clean_psnr_seen: the surfaces whose true transmission exceeds this
 METRIC_KEYS = ("psnr", "psnr_affine", "ssim", "lpips", "delta_psnr", "psnr_std", "color_var", "depth_var",
-               "anchors", "gt_clean_psnr", "gt_clean_ssim", "gt_clean_psnr_surfaces", "gt_oracle_psnr_surfaces",
+               "anchors", "gt_clean_psnr", "gt_clean_ssim", "gt_clean_psnr_surfaces", "gt_clean_psnr_seen",
+               "gt_oracle_psnr_surfaces",
                "gt_depth_absrel", "gt_depth_fraction", "airlight_err")
 
 
@@ -181,8 +186,8 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
                                                   min_views=min_views))
     metrics["anchors"] = len(tracks)
     if gt_dir is not None:
-        for key in ("gt_clean_psnr", "gt_clean_ssim", "gt_clean_psnr_surfaces", "gt_oracle_psnr_surfaces",
-                    "gt_depth_absrel", "gt_depth_fraction"):
+        for key in ("gt_clean_psnr", "gt_clean_ssim", "gt_clean_psnr_surfaces", "gt_clean_psnr_seen",
+                    "gt_oracle_psnr_surfaces", "gt_depth_absrel", "gt_depth_fraction"):
             metrics[key] = _mean(per_view, key)
         truth = read_gt_airlight(gt_dir)
         info_json = model.artifacts().get("medium.json")
@@ -221,6 +226,10 @@ def _gt_view(clean: torch.Tensor, depth: np.ndarray, gt_dir: Path, name: str,
             surfaces = torch.from_numpy(np.isfinite(true_depth))
             out["gt_clean_psnr_surfaces"] = psnr_capped(clean[surfaces], truth_t[surfaces])
             trans = gt_at_size(read_gt_array(gt_dir, "transmission", name), height, width, gt_dir, name)
+            if trans is not None:  # the surfaces the photos still show: true transmission (channel mean) > 0.3
+                seen = surfaces & torch.from_numpy(trans.mean(-1) > SEEN_TRANSMISSION)
+                if bool(seen.any()):
+                    out["gt_clean_psnr_seen"] = psnr_capped(clean[seen], truth_t[seen])
             inscatter = gt_at_size(read_gt_array(gt_dir, "inscatter", name), height, width, gt_dir, name)
             if photo is not None and trans is not None and inscatter is not None:
                 oracle = torch.from_numpy(oracle_clean(photo, trans, inscatter)).float()

@@ -320,7 +320,36 @@ def test_generalize_splits_the_oracle_gap_at_the_clean_photo_ceiling():
     assert first["oracle_surfaces"] == 50.0 and first["oracle_gap"] == 24.0
     assert first["oracle_to_ceiling"] == 22.0 and first["ceiling_gap"] == 2.0
     assert first["oracle_to_ceiling"] + first["ceiling_gap"] == first["oracle_gap"]
-    out = bench.summary("fog", lines)
+    out = bench.summary("fog", lines, "synth")
+    assert out["family"] == "synth" and {l["family"] for l in lines} == {"synth"}
     assert out["ceiling_gap_median"] == 2.0 and out["ceiling_gap_worst"] == 9.0
     assert out["oracle_to_ceiling_median"] == 23.0 and out["oracle_to_ceiling_worst"] == 25.0
-    assert out["goals"]["oracle_gap_median_below_8db"] is False
+    # issue 33's goals: +5 dB in the median scene (gains 6, 9, 6), +2 dB in every one, test PSNR within 0.3
+    assert out["clean_gain_median"] == 6.0 and out["goals"]["median_gain_5db"] is True
+    assert out["goals"]["worst_gain_2db"] is True and out["goals"]["test_psnr_within_0.3"] is True
+
+
+def test_generalize_judges_each_family_on_its_own_and_the_seen_surfaces_against_the_ceiling():
+    """Every scene belongs to one family (synth, mitsuba, real), the sweep has at least 8 Mitsuba and 2
+    real-photo scenes with fog and water in each, and a family's summary checks the surfaces the photos
+    still show (true t > 0.3) against the ceiling: within 2 dB in the median scene."""
+    bench = _bench_generalize()
+    families = {name: bench.family(name) for name in bench.SCENES}
+    assert set(families.values()) == {"synth", "mitsuba", "real"}
+    for fam, least in (("mitsuba", 8), ("real", 2)):
+        names = [n for n, f in families.items() if f == fam]
+        assert len(names) >= least and {bench.SCENES[n][0] for n in names} == {"fog", "water"}
+
+    def row(clean, seen, test=30.0):
+        return {"test_psnr": test, "clean_surfaces": clean, "clean_seen": seen, "absrel": 0.1,
+                "airlight_err": 0.02, "oracle_surfaces": None, "step_ms": 10.0}
+
+    lines = [bench.scene_line("mi-fog-light", "fog", {"3dgs": row(20.0, 21.0, 30.0), "hybrid": row(23.0, 25.0, 29.5),
+                                                       "ceiling": row(28.0, 26.0)}),
+             bench.scene_line("mi-fog-dense", "fog", {"3dgs": row(12.0, 15.0), "hybrid": row(19.0, 23.0),
+                                                       "ceiling": row(27.0, 27.5)})]
+    assert lines[0]["family"] == "mitsuba" and lines[0]["clean_gain_seen"] == 4.0 and lines[0]["ceiling_gap_seen"] == 1.0
+    out = bench.summary("fog", lines, "mitsuba")
+    assert out["ceiling_gap_seen_median"] == 2.75 and out["goals"]["seen_within_2db_of_ceiling"] is False
+    assert out["clean_gain_worst"] == 3.0 and out["goals"]["median_gain_5db"] is True
+    assert out["goals"]["test_psnr_within_0.3"] is False  # mi-fog-light lost 0.5 dB on the photos

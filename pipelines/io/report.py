@@ -49,6 +49,7 @@ _KNOWN: dict[str, tuple[str, str, str, str]] = {
     "anchors": ("SfM anchors used for consistency", "count", "", "int"),
     "gt_clean_psnr": ("Clean render vs ground truth, PSNR", "dB", UP, "db"),
     "gt_clean_psnr_surfaces": ("Clean render vs ground truth, PSNR on surfaces", "dB", UP, "db"),
+    "gt_clean_psnr_seen": ("Clean render vs ground truth, PSNR on surfaces with t > 0.3", "dB", UP, "db"),
     "gt_oracle_psnr_surfaces": ("The photos inverted with the true medium, PSNR on surfaces (the oracle)", "dB", UP,
                                 "db"),
     "gt_clean_ssim": ("Clean render vs ground truth, SSIM", "", UP, "ratio"),

@@ -78,17 +78,22 @@ def _f(x: float) -> str:
 
 
 def write_model(sparse_dir: Path, cameras: list[Camera], points: list[TrackedPoint]) -> None:
-    """cameras.txt (one shared PINHOLE camera), images.txt (IDs from 1, in view order), points3D.txt."""
+    """cameras.txt (one PINHOLE camera, or one per distinct intrinsics: a real capture's undistorted views),
+    images.txt (IDs from 1, in view order), points3D.txt."""
     sparse_dir = Path(sparse_dir)
-    cam0 = cameras[0]
-    if any((c.width, c.height, c.fx, c.fy, c.cx, c.cy) != (cam0.width, cam0.height, cam0.fx, cam0.fy, cam0.cx, cam0.cy)
-           for c in cameras):
-        raise ValueError("all views must share one camera")
+    intrinsics: list[tuple] = []
+    camera_of: list[int] = []
+    for c in cameras:
+        key = (c.width, c.height, c.fx, c.fy, c.cx, c.cy)
+        if key not in intrinsics:
+            intrinsics.append(key)
+        camera_of.append(intrinsics.index(key) + 1)
     atomic.write_text(sparse_dir / "cameras.txt", "".join([
         "# Camera list with one line of data per camera:\n",
         "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n",
-        "# Number of cameras: 1\n",
-        f"1 PINHOLE {cam0.width} {cam0.height} {_f(cam0.fx)} {_f(cam0.fy)} {_f(cam0.cx)} {_f(cam0.cy)}\n",
+        f"# Number of cameras: {len(intrinsics)}\n",
+        *(f"{k} PINHOLE {w} {h} {_f(fx)} {_f(fy)} {_f(cx)} {_f(cy)}\n"
+          for k, (w, h, fx, fy, cx, cy) in enumerate(intrinsics, start=1)),
     ]))
     per_image: list[list[str]] = [[] for _ in cameras]
     point_lines = []
@@ -110,7 +115,8 @@ def write_model(sparse_dir: Path, cameras: list[Camera], points: list[TrackedPoi
     ]
     for i, cam in enumerate(cameras):
         q = rotation_to_quaternion(cam.R)
-        image_lines.append(f"{i + 1} {' '.join(_f(c) for c in q)} {' '.join(_f(c) for c in cam.t)} 1 {cam.name}\n")
+        image_lines.append(f"{i + 1} {' '.join(_f(c) for c in q)} {' '.join(_f(c) for c in cam.t)} {camera_of[i]} "
+                           f"{cam.name}\n")
         image_lines.append(" ".join(per_image[i]) + "\n")
     atomic.write_text(sparse_dir / "images.txt", "".join(image_lines))
     atomic.write_text(sparse_dir / "points3D.txt", "".join([

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import Any, Callable
 
 import numpy as np
 
@@ -29,6 +30,22 @@ class ViewRender:
     depth: np.ndarray          # [H, W] float32 camera z-depth, inf where the ray hits nothing
     transmittance: np.ndarray  # [H, W, 3] float32
     inscatter: np.ndarray      # [H, W, 3] float32, S = I − J t: the light the medium adds (I before noise)
+
+
+@dataclass
+class SceneSource:
+    """Where a scene's photos come from: its cameras, one view at a time, its points and its medium's record."""
+
+    label: str
+    cameras: list  # synth.cameras.Camera, in name order
+    render: Callable[[int], Any]  # view index -> synth.render.ViewRender
+    points: Callable[[list, list], list]  # (z-depths, clean images) of every view -> TrackedPoints
+    medium_record: dict[str, object]
+    scene_center: list[float]
+    scene_radius: float
+    scene: dict[str, object]  # what metadata.json says of the scene
+    world: str = "z up, ground plane z = 0"
+    veil_airlight: bool = False  # the airlight is not a parameter: fit it to the views' S and t
 
 
 @functools.lru_cache(maxsize=64)

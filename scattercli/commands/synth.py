@@ -36,8 +36,9 @@ def _size(text: str) -> tuple[int, int]:
 @click.command("synth")
 @click.argument("out", type=click.Path(path_type=Path), metavar="OUT")
 @click.option("--preset", default="fog", show_default=True, help="Medium: clear, fog or underwater.")
-@click.option("--views", type=int, default=24, show_default=True, help="Number of cameras.")
-@click.option("--size", default="200x150", show_default=True, help="Image size WxH in pixels.")
+@click.option("--views", type=int, default=24, show_default=True,
+              help="Number of cameras (--over: this many of the capture's photos, evenly by name; 0: all).")
+@click.option("--size", default=None, help="Image size WxH in pixels [200x150; --over: the run's size].")
 @click.option("--fov", type=float, default=60.0, show_default=True, help="Horizontal field of view, degrees.")
 @click.option("--orbit-radius", type=float, default=6.0, show_default=True, help="Camera distance from --look-at (horizontal).")
 @click.option("--orbit-height", type=float, default=3.2, show_default=True, help="Camera height above the ground.")
@@ -74,6 +75,20 @@ def _size(text: str) -> tuple[int, int]:
               help="Per-view RGB gain exp(N(0, S²)) on images/ only, as exposure and white balance change "
                    "between photos; the gains go to gt/exposure.json.")
 @click.option("--chunk", type=int, default=32768, show_default=True, help="Rays per batch (memory only).")
+@click.option("--renderer", default="raycast", show_default=True,
+              help="raycast (this project's single-scattering ray caster) or mitsuba (Mitsuba 3's volumetric path "
+                   "tracer: multiple scattering, a sun and a sky; needs the bench extra).")
+@click.option("--albedo", default=None,
+              help="mitsuba: the medium's single-scattering albedo r,g,b [fog 0.9,0.9,0.9; water 0.5,0.75,0.8].")
+@click.option("--spp", type=int, default=256, show_default=True, help="mitsuba: samples per pixel.")
+@click.option("--max-depth", type=int, default=32, show_default=True,
+              help="mitsuba: longest light path (scattering events and bounces).")
+@click.option("--over", type=click.Path(path_type=Path), default=None, metavar="WORK",
+              help="Lay the medium on the real photos of a calibrated clear capture, with the depth of a run "
+                   "trained on them (--run); the clean truth is the photo.")
+@click.option("--run", "run", default=None, help="--over: the train run whose depth lays the medium [the newest].")
+@click.option("--transmission", type=float, default=None,
+              help="--over: set the extinction so that the median pixel keeps this transmittance [fog: 0.35].")
 @overwrite_opt
 def command(out: Path, **opts) -> None:
     """Render a synthetic scene seen through fog or water into OUT, with its ground truth.
@@ -83,18 +98,24 @@ def command(out: Path, **opts) -> None:
     options left out take the preset's value (in brackets); all are recorded in gt/medium.json.
     The same arguments give byte-identical files.
 
+    --renderer mitsuba renders the same objects with Mitsuba 3's path tracer (an independent renderer's
+    physics); --over WORK lays a known medium on a real clear capture instead, with a run's depth.
+
     \b
     Example:
       scatter-recon synth scenes/fog --preset fog --views 24 --size 200x150
       scatter-recon calibrate scenes/fog/images -o work/
+      scatter-recon synth scenes/mi-fog --renderer mitsuba --density 0.1 --height-scale 2.5 --spp 256
+      scatter-recon synth scenes/beer-fog --over work/beer --run 3dgs --preset fog --transmission 0.35
     """
     from pipelines.synthesize import SynthConfig, run
 
     vectors = {"look_at": 3, "sun_dir": 3, "sun_color": 3, "ambient": 3, "sky": 3, "airlight": 3,
-               "beta_d": 3, "beta_b": 3, "veil": 3, "sggx": 6}
+               "beta_d": 3, "beta_b": 3, "veil": 3, "sggx": 6, "albedo": 3}
     for key, count in vectors.items():
         opts[key] = _floats(key.replace("_", "-"), opts[key], count)
-    opts["size"] = _size(opts["size"])
+    opts["size"] = _size(opts["size"]) if opts["size"] is not None else None
+    opts["renderer"] = opts["renderer"].lower()
     opts["preset"] = opts["preset"].lower()
     result = run(SynthConfig(out=out, **opts))
     click.echo(str(result))
