@@ -418,6 +418,19 @@ def _over_source(cfg: SynthConfig, medium_params: dict[str, object]):
                        describe={"capture": str(work), "run": run_dir.name, "run_step": step})
 
 
+def photo_colours(points: list, photos: list[np.ndarray]) -> list:
+    """The points with the colour real SfM gives them (COLMAP: the mean over a point's observations of the
+    photo's pixel there), the medium and the noise included; the clean colour would hand the truth to any
+    model seeded from the points."""
+    out = []
+    for point in points:
+        colours = [photos[v][min(int(y), photos[v].shape[0] - 1), min(int(x), photos[v].shape[1] - 1)]
+                   for v, x, y in point.track]
+        mean = np.mean(np.asarray(colours, np.float64), axis=0)
+        out.append(dataclasses.replace(point, color=tuple(int(c) for c in np.clip(np.round(mean), 0, 255))))
+    return out
+
+
 def run(cfg: SynthConfig) -> Path:
     """Render the scene and write OUT (through a staging folder swapped in at the end). Returns OUT."""
     from .synth.colmap_text import write_model
@@ -445,7 +458,7 @@ def run(cfg: SynthConfig) -> Path:
         noise_rng = np.random.default_rng(cfg.noise_seed)
         exposure_rng = np.random.default_rng([cfg.noise_seed, 1])
         gains: dict[str, list[float]] = {}
-        depths, cleans = [], []
+        depths, cleans, photos = [], [], []
         veil_num, veil_den = np.zeros(3), np.zeros(3)
         with progress() as bar:
             task = bar.add_task(source.label, total=len(cameras))
@@ -463,7 +476,8 @@ def run(cfg: SynthConfig) -> Path:
                 if cfg.noise_std > 0:
                     observed = observed + noise_rng.normal(0.0, cfg.noise_std, observed.shape).astype(np.float32)
                 stem = Path(cam.name).stem
-                _write_png(staging / "images" / cam.name, _to_u8(observed))
+                photos.append(_to_u8(observed))
+                _write_png(staging / "images" / cam.name, photos[-1])
                 _write_png(staging / "gt" / "clean" / cam.name, _to_u8(view.clean))
                 if i in gt_views:
                     _write_npy(staging / "gt" / "depth" / f"{stem}.npy", view.depth.astype(np.float32))
@@ -473,7 +487,7 @@ def run(cfg: SynthConfig) -> Path:
                 depths.append(view.depth)
                 cleans.append(view.clean)
                 bar.advance(task)
-        points = source.points(depths, cleans)
+        points = photo_colours(source.points(depths, cleans), photos)
         write_model(staging / "sparse" / "0", cameras, points)
 
         medium_record = dict(source.medium_record)

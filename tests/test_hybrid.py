@@ -276,3 +276,37 @@ def test_native_medium_trains_like_its_torch_twin(foggy_scene, tmp_path):
     torch.testing.assert_close(a["grid"][..., :6], b["grid"][..., :6], rtol=0, atol=1e-3)  # fog: σ, albedo
     for name in ("log_sigma_scale", "log_ambient", "log_sun", "background_logit"):
         torch.testing.assert_close(a[name], b[name], rtol=0, atol=1e-4, msg=name)
+
+
+def test_what_no_gaussian_covers_looks_in_the_clean_render_as_in_the_photo(foggy_scene):
+    """--clean-far photo: the clean image of a ray that passes every Gaussian is the far radiance A_∞ the photo
+    shows there (the sky only as far as the medium lets it be seen), where --clean-far sky shows the far
+    colour itself; covered pixels differ by exactly their residual transmittance times the difference."""
+    from dataclasses import replace
+
+    from pipelines.io.ply import read_gaussian_ply
+    from pipelines.model.hybrid import HybridOptions
+    from pipelines.scene.dataset import load_dataset
+    from pipelines.scene.views import camera_from_view
+    from pipelines.train.config import model_spec, resolve
+
+    dataset = load_dataset(foggy_scene / "calibrate")
+    seed = read_gaussian_ply(foggy_scene / "seed" / "gaussians_init.ply")
+    camera = camera_from_view(dataset.views[1])
+    renders = {}
+    for far in ("sky", "photo"):
+        cfg = resolve(_cfg(foggy_scene, model_options=HybridOptions(resolution=8, samples=16, clean_far=far)))
+        model = model_spec("hybrid").build(seed, dataset, cfg)
+        with torch.no_grad():
+            renders[far] = model.render(camera, sh_degree=0, backend=BACKEND, components=True)
+        bg = model.medium.background
+    sky, photo = renders["sky"], renders["photo"]
+    far_radiance, _ = photo.medium_view.background()
+    residual = 1 - photo.alpha
+    assert torch.allclose(photo.clean - sky.clean, residual * (far_radiance - bg), atol=1e-6)
+    uncovered = residual[..., 0] > 0.999
+    assert uncovered.any() and (residual[..., 0] < 0.5).any()
+    assert torch.allclose(photo.clean[uncovered], photo.rgb[uncovered], atol=2e-3)  # no medium to take off
+    assert not torch.allclose(sky.clean[uncovered], sky.rgb[uncovered], atol=2e-3)
+    with pytest.raises(ValueError, match="clean-far"):
+        replace(HybridOptions(), clean_far="black").check()

@@ -68,3 +68,77 @@ def test_the_warm_start_matches_a_homogeneous_scene(homogeneous_fog: Path):
     start = initial_medium(dataset, HybridOptions(kind="fog", init="tracks"))
     assert np.asarray(start.sigma) == pytest.approx(np.full(3, 0.1), rel=0.2)
     assert np.asarray(start.airlight) == pytest.approx([0.8, 0.8, 0.82], abs=0.08)
+
+
+def _water_observations(sigma_d, sigma_b, veil, noise=0.003, seed=0, n_tracks=300, views=6):
+    rng = np.random.default_rng(seed)
+    clean = rng.uniform(0.05, 0.6, (n_tracks, 3))
+    track = np.repeat(np.arange(n_tracks), views)
+    distance = rng.uniform(2.0, 12.0, len(track))
+    colour = (clean[track] * np.exp(-distance[:, None] * sigma_d) + veil * (1 - np.exp(-distance[:, None] * sigma_b))
+              + rng.normal(0, noise, (len(track), 3)))
+    return distance, colour, track
+
+
+def test_the_water_fit_recovers_two_extinctions_and_keeps_one_where_one_holds():
+    """SeaThru's form fitted to the tracks: β_D, β_B and B∞ per channel; where the data have one extinction
+    the fit says so (σ_B = σ_D) rather than trading the veil against a second rate."""
+    from pipelines.model.medium_init import fit_water_from_tracks
+
+    sigmas = np.geomspace(1e-3, 3.0, 60)
+    beta_d, beta_b, veil = np.array([0.3, 0.12, 0.08]), np.array([0.15, 0.06, 0.04]), np.array([0.05, 0.35, 0.45])
+    fit = fit_water_from_tracks(*_water_observations(beta_d, beta_b, veil), sigmas)
+    assert fit.sigma_direct == pytest.approx(beta_d, rel=0.15)
+    assert fit.sigma_back[1:] == pytest.approx(beta_b[1:], rel=0.3)  # red's veil (0.05) says little of its rate
+    assert fit.veil == pytest.approx(veil, abs=0.05)
+    one = fit_water_from_tracks(*_water_observations(np.full(3, 0.1), np.full(3, 0.1), np.full(3, 0.7)), sigmas)
+    assert np.allclose(one.sigma_back, one.sigma_direct) and one.sigma_direct == pytest.approx(np.full(3, 0.1), rel=0.1)
+
+
+def test_the_dehazed_seed_colours_are_the_clean_colours_of_the_points(homogeneous_fog: Path):
+    """Each SfM point's colour taken out of a known homogeneous fog from all its observations: far closer to
+    the clean colour than what the photos show of it (the points' own colour, which real SfM gives)."""
+    from pipelines.model.medium import MediumInit
+    from pipelines.model.medium_init import dehazed_track_colours
+
+    dataset = load_dataset(homogeneous_fog)
+    xyz, dehazed = dehazed_track_colours(dataset, MediumInit(airlight=(0.8, 0.8, 0.82), sigma=(0.1, 0.1, 0.1)))
+    by_xyz = {tuple(np.round(t.xyz, 9)): t for t in dataset.tracks}
+    clean_truth, observed = [], []
+    import cv2
+
+    for p in xyz:
+        track = by_xyz[tuple(np.round(p, 9))]
+        view, pixel = int(track.view_indices[0]), track.pixels[0]
+        name = dataset.views[view].name
+        clean = cv2.imread(str(homogeneous_fog / "gt" / "clean" / name))[..., ::-1] / 255.0
+        clean_truth.append(clean[int(pixel[1]), int(pixel[0])])
+        observed.append(track.rgb)
+    error_dehazed = np.abs(dehazed - np.array(clean_truth)).mean()
+    error_observed = np.abs(np.array(observed) - np.array(clean_truth)).mean()
+    assert len(xyz) > 500 and error_dehazed < 0.35 * error_observed, (error_dehazed, error_observed)
+
+
+def test_up_is_what_level_cameras_agree_on_whatever_their_pitch():
+    """The x axes of cameras held level are horizontal: up is their common normal, exactly, where the mean
+    image-up tilts with the pitch; a camera that never turns leaves the mean image-up within its plane."""
+    from types import SimpleNamespace
+
+    from pipelines.model.medium_init import up_direction
+    from pipelines.synth.cameras import arc_cameras
+
+    def dataset_of(cameras):
+        views = []
+        for c in cameras:
+            m = np.eye(4)
+            m[:3, :3], m[:3, 3] = c.R, c.t
+            views.append(SimpleNamespace(cam_from_world=m))
+        return SimpleNamespace(views=views)
+
+    pitched = arc_cameras(12, 64, 48, 60.0, 6.0, 4.0, 100.0, -90.0, 0.4, (0.0, 0.5, 0.3))
+    tilt = -np.mean([c.R[1] for c in pitched], axis=0)
+    assert np.degrees(np.arccos(tilt[2] / np.linalg.norm(tilt))) > 20  # what the old estimate gave
+    assert up_direction(dataset_of(pitched)) == pytest.approx([0.0, 0.0, 1.0], abs=1e-9)
+    straight = [pitched[5]] * 4  # one pose: its x axis leaves a plane; the mean image-up within it
+    up = up_direction(dataset_of(straight))
+    assert abs(up @ pitched[5].R[0]) < 1e-9 and up @ tilt > 0.9 * np.linalg.norm(tilt)

@@ -243,7 +243,16 @@ def test_noise_seed_changes_noise_only(tmp_path: Path):
     c = tree_hashes(run(replace(base, out=tmp_path / "c")))
     assert a == c
     differ = {k for k in a if a[k] != b[k]}
-    assert differ == {f"images/{i:04d}.png" for i in range(3)} | {"metadata.json"}
+    # the points' colours are the photos' (as real SfM's are): they take the noise, the points do not move
+    assert differ == {f"images/{i:04d}.png" for i in range(3)} | {"metadata.json", "sparse/0/points3D.txt"}
+
+    def points(scene: str) -> tuple[list, list]:
+        rows = [line.split() for line in (tmp_path / scene / "sparse" / "0" / "points3D.txt").read_text().splitlines()
+                if not line.startswith("#")]
+        return [r[:4] + r[7:] for r in rows], [r[4:7] for r in rows]
+
+    (geometry_a, colours_a), (geometry_b, colours_b) = points("a"), points("b")
+    assert geometry_a == geometry_b and colours_a != colours_b
     meta_a = json.loads((tmp_path / "a" / "metadata.json").read_text())
     meta_b = json.loads((tmp_path / "b" / "metadata.json").read_text())
     meta_a["config"].pop("noise_seed"), meta_b["config"].pop("noise_seed")

@@ -138,17 +138,17 @@ def test_the_clean_image_is_the_foggy_render_when_the_fog_has_no_extinction(tmp_
 
 
 def test_mitsuba_images_agree_with_the_true_poses(mitsuba_scenes):
-    """The points of sparse/0 project, in every view that tracks them, onto pixels of Mitsuba's clean image
-    that show their colour (a point's colour is read in its first view only): Mitsuba's camera is the
-    COLMAP pose. Shifting the pixels by 3 breaks the agreement."""
+    """The points of sparse/0 project, in every view that tracks them, onto pixels of Mitsuba's photos that
+    show their colour (a point's colour is the mean of its observations, as real SfM gives it): Mitsuba's
+    camera is the COLMAP pose. Shifting the pixels by 3 breaks the agreement."""
     import pycolmap
 
-    scene = mitsuba_scenes["dense"]
+    scene = mitsuba_scenes["thin"]
     rec = pycolmap.Reconstruction(str(scene / "sparse" / "0"))
-    images = {im.image_id: read_rgb(scene / "gt" / "clean" / im.name) for im in rec.images.values()}
+    images = {im.image_id: read_rgb(scene / "images" / im.name) for im in rec.images.values()}
     agree, shifted = [], []
     for point in rec.points3D.values():
-        for element in list(point.track.elements)[1:]:
+        for element in point.track.elements:
             image = rec.images[element.image_id]
             u, v = np.floor(image.points2D[element.point2D_idx].xy).astype(int)
             picture = images[element.image_id]
@@ -156,7 +156,7 @@ def test_mitsuba_images_agree_with_the_true_poses(mitsuba_scenes):
             agree.append(np.abs(picture[v, u] - colour).mean())
             shifted.append(np.abs(picture[(v + 3) % picture.shape[0], (u + 3) % picture.shape[1]] - colour).mean())
     assert len(agree) > 50
-    assert np.median(agree) < 0.6 * np.median(shifted)
+    assert np.median(agree) < 0.4 * np.median(shifted)
 
 
 def test_the_same_mitsuba_arguments_give_the_same_files(tmp_path: Path, mitsuba_scenes):

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..common.console import info
 from ..common.media import MEDIA
 from ..io.ply import GaussianPly
 from ..losses.medium import total_variation
@@ -39,7 +40,7 @@ from . import gaussians as G
 from .base import ModelSpec, Render, option
 from .gaussians import scene_extent
 from .medium import MediumField, MediumInit
-from .medium_init import initial_medium, up_direction
+from .medium_init import dehazed_track_colours, initial_medium, up_direction
 from .medium_native import KERNELS
 from .medium_native import total_variation as native_total_variation
 from .medium_view import EVALUATIONS
@@ -47,6 +48,8 @@ from .splat import GaussianSplatModel, SplatOptions
 
 
 FAR_MARGIN = 1.5  # the far bound is at least this many times the farthest seed point's distance
+CLEAN_FAR = ("sky", "photo")
+SEED_COLOURS = ("photo", "dehazed")
 
 
 @dataclass(frozen=True)
@@ -84,8 +87,23 @@ class HybridOptions(SplatOptions):
     height_trend: bool = option(False, "--medium-height-trend", "Learn a global exponential trend of the extinction "
                                 "with height (off by default: on issue 21's sweep it cost up to 4.7 dB).",
                                 sets=True)
+    light_height: bool = option(False, "--medium-light-height", "Learn how the light the medium scatters changes "
+                                "with height (a global rate per channel on the albedo: fog under a sky is darker "
+                                "near the ground, water darker at depth).", sets=True)
+    ambient_lobe: bool = option(False, "--medium-ambient-lobe", "Learn how the ambient light the medium scatters "
+                                "depends on the ray's direction (brighter looking up under a sky, a forward-"
+                                "scattering medium).", sets=True)
+    medium_hold: int = option(0, "--medium-hold", "Steps at the start during which the medium's extinction does not "
+                              "learn (the lights and the far colour do), so that the Gaussians take the scene "
+                              "first.")
     far_hold: int = option(0, "--medium-far-hold", "Steps at the start during which the far colour learns at a "
                            "twentieth of its rate, so that the sky's light informs the medium first.")
+    seed_colours: str = option("photo", "--seed-colours", "The seed Gaussians' colours: the SfM points' own "
+                               "(what the photos show, haze included), or dehazed by the starting medium from "
+                               "every observation of the point.", choices=SEED_COLOURS)
+    clean_far: str = option("sky", "--clean-far", "What the clean render shows where a ray passes every "
+                            "Gaussian: the far colour (sky), or the far radiance the photo shows there (photo: "
+                            "A_inf, the sky only as far as the medium lets it be seen).", choices=CLEAN_FAR)
     colour_hold: int = option(0, "--colour-hold", "Steps at the start during which the Gaussians' colours learn "
                               "at a tenth of their rate, so that the medium takes the haze first.")
     tv_weight: float = option(1e-3, "--medium-tv", "Weight of the medium's total-variation prior.")
@@ -93,6 +111,9 @@ class HybridOptions(SplatOptions):
                        "colours over distance (fog), single-image haze-lines, or defaults.",
                        choices=("tracks", "hazelines", "default"))
     init_views: int = 8  # views the haze-lines initialisation looks at
+    water_tracks: bool = option(False, "--medium-water-tracks", "Water: start both extinctions and the veil "
+                                "from the SfM tracks (SeaThru's form fitted to every observation) instead of "
+                                "haze-lines.", sets=True)
     kernel: str = option("auto", "--medium-kernel", "The medium's lattice, lookups and prior in native CPU kernels "
                          "(auto: on the CPU) or in plain torch (their twin; CUDA always uses it).",
                          choices=KERNELS)
@@ -109,6 +130,10 @@ class HybridOptions(SplatOptions):
             raise ValueError(f"--medium-kernel must be one of {', '.join(KERNELS)}, got {self.kernel!r}")
         if self.precision not in ("auto", "bf16", "fp32"):
             raise ValueError(f"--medium-precision must be auto, bf16 or fp32, got {self.precision!r}")
+        if self.seed_colours not in SEED_COLOURS:
+            raise ValueError(f"--seed-colours must be one of {', '.join(SEED_COLOURS)}, got {self.seed_colours!r}")
+        if self.clean_far not in CLEAN_FAR:
+            raise ValueError(f"--clean-far must be one of {', '.join(CLEAN_FAR)}, got {self.clean_far!r}")
         if self.init not in ("tracks", "hazelines", "default"):
             raise ValueError(f"--medium-init must be tracks, hazelines or default, got {self.init!r}")
         for name in ("resolution", "samples", "max_rays", "init_views"):
@@ -118,7 +143,8 @@ class HybridOptions(SplatOptions):
                      "lights_lr_final", "far_lr", "far_lr_final"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"medium {name} must be positive, got {getattr(self, name)}")
-        for name, flag in (("colour_hold", "--colour-hold"), ("far_hold", "--medium-far-hold")):
+        for name, flag in (("colour_hold", "--colour-hold"), ("far_hold", "--medium-far-hold"),
+                           ("medium_hold", "--medium-hold")):
             if getattr(self, name) < 0:
                 raise ValueError(f"{flag} must be ≥ 0, got {getattr(self, name)}")
         if self.tv_weight < 0:
@@ -132,7 +158,8 @@ class HybridOptions(SplatOptions):
         return replace(self, **values)
 
     def for_checkpoint(self) -> "HybridOptions":
-        return replace(self, init="default")  # the checkpoint replaces the starting medium: no haze-lines pass
+        # the checkpoint replaces the starting medium and the seed: no haze-lines pass, no dehazing of the seed
+        return replace(self, init="default", seed_colours="photo")
 
 
 class HybridModel(GaussianSplatModel):
@@ -193,7 +220,10 @@ class HybridModel(GaussianSplatModel):
             channels = torch.cat(parts, dim=-1)
         out = rasterize(params, camera, channels, backend=backend)
         residual = 1 - out.alpha  # T_N
-        sky = self.medium.background.to(colors.dtype)
+        # the clean image of what no Gaussian covers: the far colour, or what the photo shows there (A_∞, which
+        # holds the far colour only as far as the medium lets it be seen). Under partial coverage the photo
+        # fixes α·(c − A) (fog), so A_∞ ≈ A there makes the clean colour right whatever α is
+        sky = far_radiance if self.config.clean_far == "photo" else self.medium.background.to(colors.dtype)
         if layout == "components":
             surface, inscatter, clean, trans_map = out.colors.split(3, dim=-1)
             medium = inscatter + residual * far_radiance
@@ -225,11 +255,15 @@ class HybridModel(GaussianSplatModel):
                 if group["name"] in ("sh_dc", "sh_rest"):
                     group.update(hold_steps=cfg.colour_hold, hold_scale=0.1)
         p = self.medium.params
-        groups.append({"name": "medium_grid", "params": [p["grid"]], "lr": cfg.lr, "lr_final": cfg.lr_final})
+        # --medium-hold: the extinction waits while the seed's Gaussians, transparent at the start, grow opaque
+        hold = {"hold_steps": cfg.medium_hold, "hold_scale": 0.0} if cfg.medium_hold else {}
+        groups.append({"name": "medium_grid", "params": [p["grid"]], "lr": cfg.lr, "lr_final": cfg.lr_final, **hold})
         scale = [p["log_sigma_scale"]] + ([p["height_rate"]] if cfg.height_trend else [])
         groups.append({"name": "medium_scale", "params": scale, "lr": cfg.scale_lr,
-                       "lr_final": cfg.scale_lr_final})
-        groups.append({"name": "medium_lights", "params": [p["log_ambient"], p["log_sun"], p["sun_dir"]],
+                       "lr_final": cfg.scale_lr_final, **hold})
+        lights = [p["log_ambient"], p["log_sun"], p["sun_dir"]] + ([p["albedo_height"]] if cfg.light_height else []) \
+            + ([p["ambient_lobe"]] if cfg.ambient_lobe else [])
+        groups.append({"name": "medium_lights", "params": lights,
                        "lr": cfg.lights_lr, "lr_final": cfg.lights_lr_final})
         # the far colour is seen only by rays that hit nothing: it cannot take haze off the surfaces
         groups.append({"name": "medium_far", "params": [p["background_logit"]], "lr": cfg.far_lr,
@@ -332,6 +366,25 @@ def farthest_point(dataset, points: np.ndarray) -> float:
     return float(max(np.linalg.norm(pts - c, axis=1).max() for c in centers))
 
 
+def _dehaze_seed(params: dict[str, Tensor], dataset, start: MediumInit, extent: float) -> None:
+    """The seed Gaussians that sit on an SfM point take that point's colour dehazed by the starting medium
+    (`medium_init.dehazed_track_colours`); the others keep theirs."""
+    from scipy.spatial import cKDTree
+
+    from ..io.ply import rgb_to_sh_dc
+
+    xyz, clean = dehazed_track_colours(dataset, start)
+    if not len(xyz):
+        return
+    means = params["means"].detach().cpu().double().numpy()
+    gap, nearest = cKDTree(xyz).query(means)
+    on_point = gap <= 1e-6 * max(extent, 1e-12)
+    sh = params["sh_dc"].detach().clone()
+    sh[torch.from_numpy(on_point)] = torch.as_tensor(rgb_to_sh_dc(clean[nearest[on_point]]), dtype=sh.dtype)
+    params["sh_dc"] = sh
+    info(f"train: {int(on_point.sum())} of {len(means)} seed colours dehazed by the starting medium")
+
+
 def build_hybrid(init: GaussianPly, dataset, cfg, model_class: type = HybridModel, **extra) -> HybridModel:
     """The hybrid model (or a subclass, given its extra constructor arguments) from the seed Gaussians."""
     mcfg: HybridOptions = cfg.model_options
@@ -339,8 +392,10 @@ def build_hybrid(init: GaussianPly, dataset, cfg, model_class: type = HybridMode
     extent = scene_extent(dataset)
     center, half = scene_box(dataset, init.means)
     start = initial_medium(dataset, mcfg)
+    if mcfg.seed_colours == "dehazed" and dataset.images:
+        _dehaze_seed(params, dataset, start, extent)
     field = MediumField(mcfg.kind, center, half, mcfg.resolution, sigma_unit=1.0 / extent, init=start,
-                        up=up_direction(dataset), kernel=mcfg.kernel)
+                        up=up_direction(dataset), kernel="torch" if mcfg.light_height or mcfg.ambient_lobe else mcfg.kernel)
     return model_class(params, extent, cfg.learning_rates, field, mcfg, start,
                        reach=farthest_point(dataset, init.means), **extra)
 

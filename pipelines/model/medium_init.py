@@ -61,9 +61,23 @@ def _shrunk(image: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 def up_direction(dataset) -> np.ndarray:
-    down = np.mean([np.asarray(v.cam_from_world)[1, :3] for v in dataset.views], axis=0)
-    n = np.linalg.norm(down)
-    return -down / n if n > 1e-9 else np.array([0.0, 0.0, 1.0])
+    """The world's up, unit: the direction every camera's x axis is perpendicular to (cameras are held
+    level: no roll), signed toward the cameras' mean image-up. The mean image-up alone tilts with the
+    cameras' pitch (23° on a sweep scene whose cameras look down at it); where the x axes span one
+    direction only (no camera turned), the plane they leave is fixed by the mean image-up within it."""
+    rotations = np.array([np.asarray(v.cam_from_world)[:3, :3] for v in dataset.views], np.float64)
+    right, down = rotations[:, 0], rotations[:, 1]
+    mean_up = -down.mean(axis=0)
+    values, vectors = np.linalg.eigh(right.T @ right)  # ascending
+    up = vectors[:, 0]
+    if values[1] < 0.05 * values[2]:  # the x axes are (nearly) parallel: the null space is a plane
+        axis = right.mean(axis=0) / max(np.linalg.norm(right.mean(axis=0)), 1e-12)
+        up = mean_up - (mean_up @ axis) * axis
+    n = np.linalg.norm(up)
+    if n < 1e-9:
+        return np.array([0.0, 0.0, 1.0])
+    up = up / n
+    return up if up @ mean_up >= 0 else -up
 
 
 def _default_airlight(images: list[np.ndarray]) -> np.ndarray:
@@ -172,6 +186,71 @@ def fit_from_tracks(distance: np.ndarray, colour: np.ndarray, track: np.ndarray,
     sigma, airlight, res, clear, _ = fit
     return TrackFit(sigma, airlight, np.sqrt(np.maximum(res, 0) / n), np.sqrt(np.maximum(clear, 0) / n), n,
                     len(np.unique(track[keep])))
+
+
+@dataclass(frozen=True)
+class WaterFit:
+    sigma_direct: np.ndarray  # [3] β_D per world unit
+    sigma_back: np.ndarray  # [3] β_B per world unit
+    veil: np.ndarray  # [3] B∞
+    residual: np.ndarray  # [3] RMS residual at the fit
+    residual_clear: np.ndarray  # [3] RMS residual with no medium
+
+
+RATIOS = np.geomspace(0.25, 4.0, 13)  # σ_B / σ_D candidates of the water fit (1 among them)
+
+
+def fit_water_from_tracks(distance: np.ndarray, colour: np.ndarray, track: np.ndarray, sigmas: np.ndarray,
+                          ratios: np.ndarray = RATIOS) -> WaterFit:
+    """SeaThru's two extinctions from multi-view observations of surface points: per channel and candidate
+    pair (σ_D, σ_B = r σ_D), I_n = J_k e^{−σ_D d_n} + B (1 − e^{−σ_B d_n}) is linear in (J_k, B); each J_k
+    is eliminated (J_k = Σ t (y − B u) / Σ t², t = e^{−σ_D d}, u = 1 − e^{−σ_B d}) and B has a closed form,
+
+        B = Σ_k [Σ y u − Σ t y Σ t u / Σ t²] / Σ_k [Σ u² − (Σ t u)² / Σ t²],
+
+    so the pair of least residual (B in [0, 1.5]) wins. Where the medium removes too little of the colour
+    change to say what its two rates are, r = 1 (one extinction) is preferred within 2 % of residual."""
+    _, track = np.unique(track, return_inverse=True)
+    n_tracks = int(track.max()) + 1
+
+    def per_track(values: np.ndarray) -> np.ndarray:
+        return np.bincount(track, weights=values, minlength=n_tracks)
+
+    n_k = np.bincount(track, minlength=n_tracks).astype(np.float64)
+    out = {k: np.zeros(3) for k in ("sd", "sb", "veil", "res", "clear")}
+    one = int(np.argmin(np.abs(np.log(ratios))))
+    for c in range(3):
+        y = colour[:, c].astype(np.float64)
+        s_y, s_yy = per_track(y), per_track(y * y)
+        clear = float(np.sum(s_yy - s_y ** 2 / n_k))
+        best = {"res": clear, "sd": 0.0, "sb": 0.0, "veil": float(np.median(y))}
+        best_one = dict(best)
+        for sigma in sigmas[sigmas > 0]:
+            t = np.exp(-sigma * distance)
+            s_t, s_tt, s_ty = per_track(t), per_track(t * t), per_track(t * y)
+            for j, r in enumerate(ratios):
+                u = 1.0 - np.exp(-r * sigma * distance)
+                s_u, s_uu, s_tu, s_yu = per_track(u), per_track(u * u), per_track(t * u), per_track(y * u)
+                den = float(np.sum(s_uu - s_tu ** 2 / s_tt))
+                if den <= 1e-12:
+                    continue
+                veil = float(np.sum(s_yu - s_ty * s_tu / s_tt)) / den
+                if not 0.0 <= veil <= 1.5:
+                    continue
+                res = float(np.sum(s_yy - 2 * veil * s_yu + veil * veil * s_uu - (s_ty - veil * s_tu) ** 2 / s_tt))
+                got = {"res": res, "sd": float(sigma), "sb": float(r * sigma), "veil": veil}
+                if res < best["res"]:
+                    best = got
+                if j == one and res < best_one["res"]:
+                    best_one = got
+        if best_one["res"] <= 1.02 * best["res"]:
+            best = best_one
+        for key in ("sd", "sb", "veil", "res"):
+            out[key][c] = best[key]
+        out["clear"][c] = clear
+    n = max(len(distance), 1)
+    return WaterFit(out["sd"], out["sb"], out["veil"], np.sqrt(np.maximum(out["res"], 0) / n),
+                    np.sqrt(np.maximum(out["clear"], 0) / n))
 
 
 _FOOTPRINT_PX = 1.0  # half-width, in pixels, of the window the farthest observation of a point averages
@@ -295,11 +374,55 @@ def initial_medium(dataset, cfg) -> MediumInit:
                 thick = there & (fit.sigma * np.median(dist) >= _THIN)
                 airlight = np.where(thick, np.clip(fit.airlight, 0.01, 1.0), airlight)
                 source = f"the tracks ({fit.tracks} points, {fit.observations} observations)"
+    sigma_back = None
+    if cfg.init == "tracks" and cfg.kind == "water" and getattr(cfg, "water_tracks", False):
+        dist, colour, track = _track_observations(dataset, train_idx)
+        if len(np.unique(track)) >= MIN_FIT_TRACKS:
+            fit = fit_water_from_tracks(dist, colour, track, np.geomspace(1e-3, 10.0, 40) / extent)
+            there = fit.residual ** 2 < (1 - _CLEAR_GAIN) * fit.residual_clear ** 2
+            sigma = np.where(there & (fit.sigma_direct > 0), fit.sigma_direct, 1e-3 / extent)
+            sigma_back = np.clip(np.where(there & (fit.sigma_back > 0), fit.sigma_back, 1e-3 / extent),
+                                 1e-3 / extent, 10.0 / extent)
+            thick = there & (fit.sigma_back * np.median(dist) >= _THIN)
+            airlight = np.where(thick, np.clip(fit.veil, 0.01, 1.0), airlight)
+            source = f"the tracks, two extinctions ({len(np.unique(track))} points, {len(dist)} observations)"
     if sigma is None:  # haze-lines' transmission only where the track fit did not give σ
         sigma = _hazelines_sigma(dataset, picks, shrunk, airlight, cfg.kind, default_sigma)
     sigma = np.clip(sigma, 1e-3 / extent, 10.0 / extent)
+    if cfg.kind == "water" and sigma_back is None:
+        sigma_back = sigma
     info(f"train: medium initialised from {source} on {len(picks)} views: airlight "
-         f"{np.array2string(airlight, precision=3)}, extinction {np.array2string(sigma, precision=4)} per unit")
+         f"{np.array2string(airlight, precision=3)}, extinction {np.array2string(sigma, precision=4)} per unit"
+         + (f" (back-scatter {np.array2string(np.asarray(sigma_back), precision=4)})" if cfg.kind == "water" else ""))
     return MediumInit(airlight=tuple(float(a) for a in airlight), sigma=tuple(float(s) for s in sigma),
-                      sigma_back=tuple(float(s) for s in sigma) if cfg.kind == "water" else None,
+                      sigma_back=tuple(float(s) for s in sigma_back) if cfg.kind == "water" else None,
                       sun_dir=up, background=tuple(float(a) for a in np.clip(airlight, 0.01, 0.99)))
+
+
+def dehazed_track_colours(dataset, start: MediumInit) -> tuple[np.ndarray, np.ndarray]:
+    """(xyz [K, 3], clean colour [K, 3]) of the SfM points seen in ≥ 2 training views, each point's colour
+    taken out of the starting medium: per channel, the least-squares J of its observations
+    I_n = J τ_D,n + A (1 − τ_B,n), τ = e^{−σ d_n} (d_n the camera-to-point distance),
+
+        J = Σ_n τ_D,n (I_n − A (1 − τ_B,n)) / Σ_n τ_D,n²,
+
+    clipped to [0, 1]. An SfM point's own colour is what the photos show of it, the medium included: a seed
+    that starts from it starts with the haze in the Gaussians, and the first steps then thin the medium to
+    match instead of clearing the colours (measured: docs/results.md, issue 33)."""
+    dist, colour, track = _track_observations(dataset, dataset.split("train"))
+    if not len(dist):
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    counts = np.bincount(track, minlength=len(dataset.tracks))
+    keep = counts[track] >= 2
+    dist, colour, track = dist[keep], colour[keep], track[keep]
+    sigma_d = np.asarray(start.sigma, np.float64)
+    sigma_b = np.asarray(start.sigma_back if start.sigma_back is not None else start.sigma, np.float64)
+    airlight = np.asarray(start.airlight, np.float64)
+    t_d = np.exp(-dist[:, None] * sigma_d)  # [N, 3]
+    veil = airlight * (1 - np.exp(-dist[:, None] * sigma_b))
+    ids, inverse = np.unique(track, return_inverse=True)
+    num = np.stack([np.bincount(inverse, weights=t_d[:, c] * (colour[:, c] - veil[:, c])) for c in range(3)], 1)
+    den = np.stack([np.bincount(inverse, weights=t_d[:, c] ** 2) for c in range(3)], 1)
+    clean = np.clip(num / np.maximum(den, 1e-12), 0.0, 1.0)
+    xyz = np.array([dataset.tracks[int(k)].xyz for k in ids], np.float64).reshape(-1, 3)
+    return xyz, clean

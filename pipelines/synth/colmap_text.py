@@ -23,7 +23,7 @@ DEPTH_TOL = 0.01        # relative z-depth agreement with the view's depth map a
 @dataclass(frozen=True)
 class TrackedPoint:
     xyz: np.ndarray                                   # [3] world
-    color: tuple[int, int, int]                       # clean colour at the first observation, 0–255
+    color: tuple[int, int, int]                       # 0–255 (synthesize.photo_colours: the photos' mean)
     track: tuple[tuple[int, float, float], ...]       # (view index, u, v) in COLMAP pixel coordinates
 
 
