@@ -383,6 +383,43 @@ def test_bad_inputs_are_rejected():
     assert {"torch", "cpu"} <= set(available_backends())
 
 
+def test_build_lock_recovers_from_a_build_killed_mid_compile(tmp_path):
+    """A build killed while holding torch's baton must not make the next build (`make setup`) wait forever."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    directory = tmp_path / "ext"
+    directory.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time, pathlib\n"
+        "from pipelines.raster.native import build_lock\n"
+        f"d = pathlib.Path({str(directory)!r})\n"
+        "with build_lock(d):\n"
+        "    (d / 'lock').touch()\n"  # what torch's FileBaton does when a build starts
+        "    print('held', flush=True)\n"
+        "    time.sleep(60)\n")], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        from pipelines.raster.native import build_lock
+
+        import fcntl
+        with open(directory.with_name("ext.flock"), "a+") as handle:  # a live build is not disturbed
+            with pytest.raises(BlockingIOError):
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert (directory / "lock").exists()
+        holder.send_signal(signal.SIGKILL)
+        holder.wait(timeout=10)
+        start = time.monotonic()
+        with build_lock(directory):
+            assert not (directory / "lock").exists()
+        assert time.monotonic() - start < 5
+    finally:
+        holder.kill()
+        holder.wait()
+
+
 # ------------------------------------------------------------------------------------------------
 # CUDA (gsplat) against the native CPU kernel
 

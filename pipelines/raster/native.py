@@ -28,11 +28,14 @@ backward pixel rows; `python -m pipelines.raster.native --vec-report` prints the
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
 import platform
 import subprocess
 import sys
 import threading
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
@@ -86,6 +89,25 @@ def compile_flags(base: str = "scatter_raster_cpu") -> tuple[str, list[str]]:
 
 _extensions: dict[str, ModuleType] = {}
 
+# torch's own build lock (a file named "lock" in the build directory, polled until it disappears) is never
+# removed when its holder is killed mid-compile, so every later build, `make setup` included, then waits
+# forever. An flock is released by the kernel when its holder dies; while this process holds it, no build of
+# ours is running, and a baton left in the directory is a dead build's.
+_BATON = "lock"
+
+
+@contextlib.contextmanager
+def build_lock(directory: Path) -> Iterator[None]:
+    """Hold the build of ``directory`` for this process; remove a baton that a killed build left behind."""
+    with open(directory.with_name(directory.name + ".flock"), "a+") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            with contextlib.suppress(FileNotFoundError):
+                (directory / _BATON).unlink()
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
 
 def build_extension(base: str, sources: list[Path]) -> ModuleType:
     """Compile (first call) or load the cached extension ``base`` from C++ ``sources``, with this module's flags.
@@ -101,14 +123,16 @@ def build_extension(base: str, sources: list[Path]) -> ModuleType:
             if bin_dir not in os.environ.get("PATH", "").split(os.pathsep):
                 os.environ["PATH"] = bin_dir + os.pathsep + os.environ.get("PATH", "")
             name, flags = compile_flags(base)
-            _extensions[base] = load(
-                name=name,
-                sources=[str(path) for path in sources],
-                extra_cflags=flags,
-                extra_ldflags=["-fopenmp"],
-                build_directory=str(build_directory(name)),
-                verbose=bool(os.environ.get("SCATTER_RECON_VERBOSE_BUILD")),
-            )
+            directory = build_directory(name)
+            with build_lock(directory):
+                _extensions[base] = load(
+                    name=name,
+                    sources=[str(path) for path in sources],
+                    extra_cflags=flags,
+                    extra_ldflags=["-fopenmp"],
+                    build_directory=str(directory),
+                    verbose=bool(os.environ.get("SCATTER_RECON_VERBOSE_BUILD")),
+                )
     return _extensions[base]
 
 
