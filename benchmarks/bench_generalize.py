@@ -169,10 +169,47 @@ def make_scene(cache: Path, name: str, mode: str, more: dict[str, object] | None
     return scene, work
 
 
+def recoloured_model(sparse: Path, images: Path, out: Path) -> Path:
+    """A copy of the COLMAP text model ``sparse`` whose points take the colour of ``images`` (the mean over
+    each point's observations, as SfM on those photos would give it)."""
+    import cv2
+    import numpy as np
+
+    lines = [line for line in (sparse / "images.txt").read_text().splitlines() if not line.startswith("#")]
+    names, points2d = {}, {}
+    for k in range(0, len(lines), 2):
+        head, tokens = lines[k].split(), lines[k + 1].split()
+        names[int(head[0])] = head[9]
+        points2d[int(head[0])] = [(float(tokens[j]), float(tokens[j + 1])) for j in range(0, len(tokens), 3)]
+    photos = {i: cv2.imread(str(images / name))[..., ::-1] for i, name in names.items()}
+    rows = []
+    for line in (sparse / "points3D.txt").read_text().splitlines():
+        if line.startswith("#"):
+            rows.append(line)
+            continue
+        parts, track = line.split(), line.split()[8:]
+        seen = []
+        for j in range(0, len(track), 2):
+            image, index = int(track[j]), int(track[j + 1])
+            x, y = points2d[image][index]
+            photo = photos[image]
+            seen.append(photo[min(int(y), photo.shape[0] - 1), min(int(x), photo.shape[1] - 1)])
+        parts[4:7] = [str(int(c)) for c in np.clip(np.round(np.mean(np.asarray(seen, float), axis=0)), 0, 255)]
+        rows.append(" ".join(parts))
+    out.mkdir(parents=True, exist_ok=True)
+    for name in ("cameras.txt", "images.txt"):
+        (out / name).write_text((sparse / name).read_text())
+    (out / "points3D.txt").write_text("\n".join(rows) + "\n")
+    return out
+
+
 def clean_workspace(scene: Path, work: Path) -> Path:
-    """A workspace whose photos are the scene's clean images (gt/clean), with the same poses and seed."""
+    """A workspace whose photos are the scene's clean images (gt/clean), with the same poses and points, the
+    points coloured by the clean images (as SfM on them would colour them; the scene's own points carry the
+    foggy photos' colours)."""
     clean = work.parent / "work-clean"
-    _cli("calibrate", str(scene / "gt" / "clean"), "-o", str(clean), "--colmap", str(scene / "sparse" / "0"))
+    sparse = recoloured_model(scene / "sparse" / "0", scene / "gt" / "clean", work.parent / "sparse-clean")
+    _cli("calibrate", str(scene / "gt" / "clean"), "-o", str(clean), "--colmap", str(sparse))
     _cli("seed", str(clean))
     return clean
 
