@@ -87,15 +87,6 @@ class HybridOptions(SplatOptions):
     height_trend: bool = option(False, "--medium-height-trend", "Learn a global exponential trend of the extinction "
                                 "with height (off by default: on issue 21's sweep it cost up to 4.7 dB).",
                                 sets=True)
-    light_height: bool = option(False, "--medium-light-height", "Learn how the light the medium scatters changes "
-                                "with height (a global rate per channel on the albedo: fog under a sky is darker "
-                                "near the ground, water darker at depth).", sets=True)
-    ambient_lobe: bool = option(False, "--medium-ambient-lobe", "Learn how the ambient light the medium scatters "
-                                "depends on the ray's direction (brighter looking up under a sky, a forward-"
-                                "scattering medium).", sets=True)
-    medium_hold: int = option(0, "--medium-hold", "Steps at the start during which the medium's extinction does not "
-                              "learn (the lights and the far colour do), so that the Gaussians take the scene "
-                              "first.")
     far_hold: int = option(0, "--medium-far-hold", "Steps at the start during which the far colour learns at a "
                            "twentieth of its rate, so that the sky's light informs the medium first.")
     seed_colours: str = option("photo", "--seed-colours", "The seed Gaussians' colours: the SfM points' own "
@@ -143,8 +134,7 @@ class HybridOptions(SplatOptions):
                      "lights_lr_final", "far_lr", "far_lr_final"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"medium {name} must be positive, got {getattr(self, name)}")
-        for name, flag in (("colour_hold", "--colour-hold"), ("far_hold", "--medium-far-hold"),
-                           ("medium_hold", "--medium-hold")):
+        for name, flag in (("colour_hold", "--colour-hold"), ("far_hold", "--medium-far-hold")):
             if getattr(self, name) < 0:
                 raise ValueError(f"{flag} must be ≥ 0, got {getattr(self, name)}")
         if self.tv_weight < 0:
@@ -255,15 +245,11 @@ class HybridModel(GaussianSplatModel):
                 if group["name"] in ("sh_dc", "sh_rest"):
                     group.update(hold_steps=cfg.colour_hold, hold_scale=0.1)
         p = self.medium.params
-        # --medium-hold: the extinction waits while the seed's Gaussians, transparent at the start, grow opaque
-        hold = {"hold_steps": cfg.medium_hold, "hold_scale": 0.0} if cfg.medium_hold else {}
-        groups.append({"name": "medium_grid", "params": [p["grid"]], "lr": cfg.lr, "lr_final": cfg.lr_final, **hold})
+        groups.append({"name": "medium_grid", "params": [p["grid"]], "lr": cfg.lr, "lr_final": cfg.lr_final})
         scale = [p["log_sigma_scale"]] + ([p["height_rate"]] if cfg.height_trend else [])
         groups.append({"name": "medium_scale", "params": scale, "lr": cfg.scale_lr,
-                       "lr_final": cfg.scale_lr_final, **hold})
-        lights = [p["log_ambient"], p["log_sun"], p["sun_dir"]] + ([p["albedo_height"]] if cfg.light_height else []) \
-            + ([p["ambient_lobe"]] if cfg.ambient_lobe else [])
-        groups.append({"name": "medium_lights", "params": lights,
+                       "lr_final": cfg.scale_lr_final})
+        groups.append({"name": "medium_lights", "params": [p["log_ambient"], p["log_sun"], p["sun_dir"]],
                        "lr": cfg.lights_lr, "lr_final": cfg.lights_lr_final})
         # the far colour is seen only by rays that hit nothing: it cannot take haze off the surfaces
         groups.append({"name": "medium_far", "params": [p["background_logit"]], "lr": cfg.far_lr,
@@ -395,7 +381,7 @@ def build_hybrid(init: GaussianPly, dataset, cfg, model_class: type = HybridMode
     if mcfg.seed_colours == "dehazed" and dataset.images:
         _dehaze_seed(params, dataset, start, extent)
     field = MediumField(mcfg.kind, center, half, mcfg.resolution, sigma_unit=1.0 / extent, init=start,
-                        up=up_direction(dataset), kernel="torch" if mcfg.light_height or mcfg.ambient_lobe else mcfg.kernel)
+                        up=up_direction(dataset), kernel=mcfg.kernel)
     return model_class(params, extent, cfg.learning_rates, field, mcfg, start,
                        reach=farthest_point(dataset, init.means), **extra)
 

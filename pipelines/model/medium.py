@@ -220,11 +220,6 @@ class MediumField:
             # the extinction's height rate k: σ ∝ e^{−k h} with h the height above the box centre along ``up``
             # (in units of σ_unit, i.e. per scene extent); 0 is a medium with no global trend in height
             "height_rate": torch.nn.Parameter(torch.zeros(1, dtype=dtype)),
-            # the light the medium receives with height: ρ(x) = sigmoid(r_a + κ h), κ per channel (0: none)
-            "albedo_height": torch.nn.Parameter(torch.zeros(3, dtype=dtype)),
-            # the ambient light's dependence on the direction of the ray: L_amb,c · exp(v_c · d), v_c [3] per
-            # channel (0: isotropic), the forward-peaked scattering of a sky above and a ground below
-            "ambient_lobe": torch.nn.Parameter(torch.zeros(3, 3, dtype=dtype)),
             "log_ambient": torch.nn.Parameter(torch.as_tensor(np.log(ambient), dtype=dtype)),
             "log_sun": torch.nn.Parameter(torch.as_tensor(np.log(np.maximum(ambient * init.sun_fraction, 1e-30)),
                                                          dtype=dtype)),
@@ -291,10 +286,7 @@ class MediumField:
         """Trilinear lookup of the raw grid at world points, decoded (see the module docstring)."""
         grid = self.params["grid"]
         points = points.to(grid.dtype)
-        return self.decode(trilinear(grid, self.grid_coords(points)), self.height_term(points), self.height(points))
-
-    def height(self, points: Tensor) -> Tensor:  # [P, 3] world -> [P, 1] height above the box centre, in extents
-        return (((points - self.box_center) @ self.up)[:, None] * self.sigma_unit).clamp(-HEIGHT_LOG_MAX, HEIGHT_LOG_MAX)
+        return self.decode(trilinear(grid, self.grid_coords(points)), self.height_term(points))
 
     def height_term(self, points: Tensor) -> Tensor:  # [P, 3] world -> [P, 1] log-factor −k h
         """−k h, h the height of the points above the box centre along ``up`` in units of 1/σ_unit (scene
@@ -303,8 +295,7 @@ class MediumField:
         height = ((points - self.box_center) @ self.up)[:, None] * self.sigma_unit
         return (-self.params["height_rate"] * height).clamp(-HEIGHT_LOG_MAX, HEIGHT_LOG_MAX)
 
-    def decode(self, raw: Tensor, height_term: Tensor | float = 0.0,
-               height: Tensor | float = 0.0) -> MediumPoint:  # [P, C] raw -> decoded
+    def decode(self, raw: Tensor, height_term: Tensor | float = 0.0) -> MediumPoint:  # [P, C] raw -> decoded
         scale = self.params["log_sigma_scale"]
         sigma_direct = self.sigma_unit * torch.exp(raw[:, 0:3] + scale[0:3] + height_term)
         off = 3
@@ -314,15 +305,14 @@ class MediumField:
         else:
             sigma_back = sigma_direct
         return MediumPoint(sigma_direct=sigma_direct, sigma_back=sigma_back,
-                           albedo=torch.sigmoid(raw[:, off:off + 3] + self.params["albedo_height"] * height),
+                           albedo=torch.sigmoid(raw[:, off:off + 3]),
                            sggx_log_scales=raw[:, off + 3:off + 6], sggx_quats=raw[:, off + 6:off + 10])
 
     def inscatter(self, point: MediumPoint, omega_out: Tensor) -> Tensor:  # omega_out [..., 3] -> L_s [..., 3]
         """L_s = ρ (L_amb + E f_p(ω_l → ω_o | S)); shapes broadcast as in `sggx_phase` (points [P, 1, ·]
         against view directions [P, V, 3] give every point toward every view)."""
         phase = sggx_phase(point.sggx_log_scales, point.sggx_quats, self.sun_direction, omega_out)
-        ambient = self.ambient * torch.exp(-omega_out @ self.params["ambient_lobe"].T)  # d = −ω_o
-        return point.albedo * (ambient + self.sun_radiance * phase[..., None])
+        return point.albedo * (self.ambient + self.sun_radiance * phase[..., None])
 
     def radiance(self, points: Tensor, omega_out: Tensor) -> Tensor:  # [P, 3], [P, V, 3] unit -> [P, V, 3]
         """L_s at each point toward each of its V directions (the points and directions are constants)."""
@@ -374,7 +364,7 @@ class MediumField:
         a = axis[inside]
         box = torch.stack(torch.meshgrid(a, a, a, indexing="ij"), dim=-1).reshape(-1, 3)  # in [-1, 1]³
         points = self.box_center + box * self.box_half
-        return self.decode(sub.reshape(-1, self.channels), self.height_term(points), self.height(points))
+        return self.decode(sub.reshape(-1, self.channels), self.height_term(points))
 
     def airlight(self) -> Tensor:  # [3]
         """Â_c = L_amb,c · Σ σ_B,c ρ_c / Σ σ_B,c over the nodes inside the box (module docstring)."""
