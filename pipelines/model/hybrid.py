@@ -89,12 +89,14 @@ class HybridOptions(SplatOptions):
                                 sets=True)
     far_hold: int = option(0, "--medium-far-hold", "Steps at the start during which the far colour learns at a "
                            "twentieth of its rate, so that the sky's light informs the medium first.")
-    seed_colours: str = option("photo", "--seed-colours", "The seed Gaussians' colours: the SfM points' own "
-                               "(what the photos show, haze included), or dehazed by the starting medium from "
-                               "every observation of the point.", choices=SEED_COLOURS)
-    clean_far: str = option("sky", "--clean-far", "What the clean render shows where a ray passes every "
-                            "Gaussian: the far colour (sky), or the far radiance the photo shows there (photo: "
-                            "A_inf, the sky only as far as the medium lets it be seen).", choices=CLEAN_FAR)
+    seed_colours: str = option("dehazed", "--seed-colours", "The seed Gaussians' colours: dehazed by the starting "
+                               "medium from every observation of the point, or the SfM points' own (photo: what "
+                               "the photos show, haze included, which the Gaussians then keep).",
+                               choices=SEED_COLOURS)
+    clean_far: str = option("photo", "--clean-far", "What the clean render shows where a ray passes every "
+                            "Gaussian: the far radiance the photo shows there (photo: A_inf, the sky only as "
+                            "far as the medium lets it be seen), or the learned far colour (sky), which no "
+                            "photo pins down where the medium hides it.", choices=CLEAN_FAR)
     colour_hold: int = option(0, "--colour-hold", "Steps at the start during which the Gaussians' colours learn "
                               "at a tenth of their rate, so that the medium takes the haze first.")
     tv_weight: float = option(1e-3, "--medium-tv", "Weight of the medium's total-variation prior.")
