@@ -95,6 +95,23 @@ def test_the_water_fit_recovers_two_extinctions_and_keeps_one_where_one_holds():
     assert np.allclose(one.sigma_back, one.sigma_direct) and one.sigma_direct == pytest.approx(np.full(3, 0.1), rel=0.1)
 
 
+def test_water_starts_from_the_tracks_with_its_direct_extinction(tmp_path: Path):
+    """Water starts from the one-extinction track fit (issue 33): on a synth water scene its σ is SeaThru's
+    direct β_D within 20 % and its airlight the veil, where haze-lines' start is about half of β_D (which
+    training did not recover: the clean surfaces stayed hazy)."""
+    beta_d, beta_b, veil = (0.3, 0.12, 0.08), (0.25, 0.11, 0.07), (0.05, 0.25, 0.2)
+    scene = synth(SynthConfig(out=tmp_path / "scene", preset="underwater", views=12, size=(96, 72),
+                              beta_d=beta_d, beta_b=beta_b, veil=veil))
+    dataset = load_dataset(scene)
+    start = initial_medium(dataset, HybridOptions(kind="water", init="tracks"))
+    assert np.asarray(start.sigma) == pytest.approx(beta_d, rel=0.2)
+    assert start.sigma_back == start.sigma
+    assert np.asarray(start.airlight) == pytest.approx(veil, abs=0.03)
+    hazelines = initial_medium(dataset, HybridOptions(kind="water", init="hazelines"))
+    assert np.all(np.abs(np.log(np.asarray(start.sigma) / beta_d)) <
+                  np.abs(np.log(np.asarray(hazelines.sigma) / beta_d))), (start.sigma, hazelines.sigma)
+
+
 def test_the_dehazed_seed_colours_are_the_clean_colours_of_the_points(homogeneous_fog: Path):
     """Each SfM point's colour taken out of a known homogeneous fog from all its observations: far closer to
     the clean colour than what the photos show of it (the points' own colour, which real SfM gives)."""

@@ -101,12 +101,12 @@ class HybridOptions(SplatOptions):
                               "at a tenth of their rate, so that the medium takes the haze first.")
     tv_weight: float = option(1e-3, "--medium-tv", "Weight of the medium's total-variation prior.")
     init: str = option("tracks", "--medium-init", "Start the airlight and extinction from the SfM tracks' "
-                       "colours over distance (fog), single-image haze-lines, or defaults.",
+                       "colours over distance, single-image haze-lines, or defaults.",
                        choices=("tracks", "hazelines", "default"))
     init_views: int = 8  # views the haze-lines initialisation looks at
     water_tracks: bool = option(False, "--medium-water-tracks", "Water: start both extinctions and the veil "
-                                "from the SfM tracks (SeaThru's form fitted to every observation) instead of "
-                                "haze-lines.", sets=True)
+                                "from SeaThru's two-extinction form fitted to the SfM tracks, instead of one "
+                                "extinction for both.", sets=True)
     kernel: str = option("auto", "--medium-kernel", "The medium's lattice, lookups and prior in native CPU kernels "
                          "(auto: on the CPU) or in plain torch (their twin; CUDA always uses it).",
                          choices=KERNELS)

@@ -361,7 +361,10 @@ def initial_medium(dataset, cfg) -> MediumInit:
     airlight = np.median(np.array([estimate_airlight(im, medium=cfg.kind) for im, _ in shrunk.values()]), axis=0)
     airlight = np.clip(airlight, 0.01, 1.0)
     sigma, source = None, "haze-lines"
-    if cfg.init == "tracks" and cfg.kind == "fog":
+    water_tracks = cfg.kind == "water" and getattr(cfg, "water_tracks", False)
+    # water without the two-extinction fit: the same one-extinction fit as fog (β_B = β_D, the veil as its
+    # airlight), which on the sweep's water gives β_D within 10 % where haze-lines gives half of it
+    if cfg.init == "tracks" and cfg.kind in ("fog", "water") and not water_tracks:
         dist, colour, track = _track_observations(dataset, train_idx)
         if len(dist):
             # candidate σ: 0 and 80 log-spaced values from 10⁻³ to 10 per scene extent
@@ -375,7 +378,7 @@ def initial_medium(dataset, cfg) -> MediumInit:
                 airlight = np.where(thick, np.clip(fit.airlight, 0.01, 1.0), airlight)
                 source = f"the tracks ({fit.tracks} points, {fit.observations} observations)"
     sigma_back = None
-    if cfg.init == "tracks" and cfg.kind == "water" and getattr(cfg, "water_tracks", False):
+    if cfg.init == "tracks" and water_tracks:
         dist, colour, track = _track_observations(dataset, train_idx)
         if len(np.unique(track)) >= MIN_FIT_TRACKS:
             fit = fit_water_from_tracks(dist, colour, track, np.geomspace(1e-3, 10.0, 40) / extent)
