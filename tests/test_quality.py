@@ -106,9 +106,15 @@ def dark_sky_runs(tmp_path_factory) -> dict[str, dict]:
     return _train_both(scene, root / "work", "fog", steps=DARK_SKY_STEPS, downscale=1)
 
 
+def assert_takes_the_medium_off(runs: dict[str, dict], surfaces_gain: float = 3.0, fit_loss: float = 0.3) -> None:
+    """hybrid's clean render on the surfaces at least ``surfaces_gain`` dB above 3dgs's, its fit to the photos
+    at most ``fit_loss`` dB below."""
+    ref, hyb = runs["3dgs"], runs["hybrid"]
+    summary = _summary(runs)
+    assert hyb["gt_clean_psnr_surfaces"] >= ref["gt_clean_psnr_surfaces"] + surfaces_gain, summary
+    assert hyb["psnr"] >= ref["psnr"] - fit_loss, summary
+
+
 @pytest.mark.slow
 def test_hybrid_takes_a_dense_fog_under_a_dark_sky_off_the_surfaces(dark_sky_runs):
-    ref, hyb = dark_sky_runs["3dgs"], dark_sky_runs["hybrid"]
-    summary = _summary(dark_sky_runs)
-    assert hyb["gt_clean_psnr_surfaces"] >= ref["gt_clean_psnr_surfaces"] + 3.0, summary
-    assert hyb["psnr"] >= ref["psnr"] - 0.3, summary
+    assert_takes_the_medium_off(dark_sky_runs)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import pytest
 
-from .test_quality import _summary, _train_both
+from .test_quality import _train_both, assert_takes_the_medium_off
 from .test_train import REPO
 
 MITSUBA_SCENE = REPO / "tests" / "data" / "mitsuba_fog"
@@ -26,7 +26,4 @@ def mitsuba_runs(tmp_path_factory) -> dict[str, dict]:
 
 @pytest.mark.slow
 def test_hybrid_takes_another_renderers_fog_off_the_surfaces(mitsuba_runs):
-    ref, hyb = mitsuba_runs["3dgs"], mitsuba_runs["hybrid"]
-    summary = _summary(mitsuba_runs)
-    assert hyb["gt_clean_psnr_surfaces"] >= ref["gt_clean_psnr_surfaces"] + 3.0, summary
-    assert hyb["psnr"] >= ref["psnr"] - 0.3, summary
+    assert_takes_the_medium_off(mitsuba_runs)

@@ -164,7 +164,11 @@ def test_point_cloud_reads_back_and_renders_what_the_checkpoint_renders(trained,
 
 def test_clean_scene_export_is_what_a_plain_3dgs_viewer_draws_without_the_medium(trained, rendered):
     """What SuperSplat does with point_cloud.ply (the ordinary 3DGS composite over the background colour that
-    clean_scene.json names) gives the hybrid run's clean image; cameras.json holds the calibrated cameras."""
+    clean_scene.json names) gives the hybrid run's clean image with `--clean-far sky`; with `--clean-far photo`
+    (the default) only the rays the Gaussians leave uncovered differ, by their far radiance, which no constant
+    background holds. cameras.json holds the calibrated cameras."""
+    from dataclasses import replace
+
     from pipelines.io.ply import read_gaussian_ply
     from pipelines.model import gaussians as G
     from pipelines.model.splat import GaussianSplatModel
@@ -180,15 +184,21 @@ def test_clean_scene_export_is_what_a_plain_3dgs_viewer_draws_without_the_medium
     assert record["sh_degree"] == degree
     sky = torch.tensor(record["background_rgb"])
     assert torch.allclose(sky, model.medium.background.detach().float(), atol=1e-6)
+    assert model.config.clean_far == "photo"
     plain = GaussianSplatModel(G.params_from_ply(read_gaussian_ply(out / "point_cloud.ply"), cfg.max_sh_degree), 1.0,
                                cfg.learning_rates, tuple(sky.tolist()))
     for index in dataset.split("test"):
         camera = camera_from_view(dataset.views[index])
         with torch.no_grad():
-            clean = model.render(camera, sh_degree=degree, backend=BACKEND, components=True).clean
+            parts = model.render(camera, sh_degree=degree, backend=BACKEND, components=True)
             drawn = plain.render(camera, sh_degree=degree, backend=BACKEND).rgb
             photographed = model.render(camera, sh_degree=degree, backend=BACKEND).rgb
-        assert float((clean - drawn).abs().max()) < 1e-5
+            model.config = replace(model.config, clean_far="sky")
+            clean_sky = model.render(camera, sh_degree=degree, backend=BACKEND, components=True).clean
+            model.config = replace(model.config, clean_far="photo")
+        assert float((clean_sky - drawn).abs().max()) < 1e-5
+        uncovered = 1 - parts.alpha
+        assert bool(torch.all((parts.clean - drawn).abs() <= 1.5 * uncovered + 1e-5))
         assert float((photographed - drawn).abs().mean()) > 0.01  # and it is not the foggy picture
 
     cameras = json.loads((out / "cameras.json").read_text())
