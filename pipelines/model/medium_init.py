@@ -8,8 +8,9 @@ colour J per track are fitted to every observation by least squares. This needs 
 so it holds in light haze and clear air, where haze-lines' airlight vote has little to go on (issue 21's
 sweep: 0.36 against a true 0.72-0.80 in the lightest fog). Where the fitted medium removes too little of
 the tracks' colour change to be there at all, σ starts near zero; where it is too thin to say what its
-airlight is, A comes from haze-lines. Water, whose two extinctions this fit does not separate, and
-scenes with fewer than MIN_FIT_TRACKS multi-view tracks start as with ``init="hazelines"``.
+airlight is, A comes from haze-lines. Water takes the same fit, one extinction for SeaThru's β_D and β_B
+and the veil as A (``water_tracks`` fits the two apart instead); scenes with fewer than MIN_FIT_TRACKS
+multi-view tracks start as with ``init="hazelines"``.
 
 ``init="hazelines"`` (and the fallback of "tracks"): for ``init_views`` training views spread evenly over
 the split (shrunk to at most 320 pixels wide):
@@ -363,7 +364,7 @@ def initial_medium(dataset, cfg) -> MediumInit:
     sigma, source = None, "haze-lines"
     water_tracks = cfg.kind == "water" and getattr(cfg, "water_tracks", False)
     # water without the two-extinction fit: the same one-extinction fit as fog (β_B = β_D, the veil as its
-    # airlight), which on the sweep's water gives β_D within 10 % where haze-lines gives half of it
+    # airlight), which on the sweep's water gives β_D within 16 % where haze-lines gives half of it
     if cfg.init == "tracks" and cfg.kind in ("fog", "water") and not water_tracks:
         dist, colour, track = _track_observations(dataset, train_idx)
         if len(dist):
