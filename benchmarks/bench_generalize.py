@@ -170,36 +170,32 @@ def make_scene(cache: Path, name: str, mode: str, more: dict[str, object] | None
 
 
 def recoloured_model(sparse: Path, images: Path, out: Path) -> Path:
-    """A copy of the COLMAP text model ``sparse`` whose points take the colour of ``images`` (the mean over
-    each point's observations, as SfM on those photos would give it)."""
+    """A copy of the COLMAP model ``sparse`` whose points take the colour of ``images`` as SfM on those photos
+    would give it (`synthesize.photo_colours`: the mean over each point's observations)."""
     import cv2
     import numpy as np
 
-    lines = [line for line in (sparse / "images.txt").read_text().splitlines() if not line.startswith("#")]
-    names, points2d = {}, {}
-    for k in range(0, len(lines), 2):
-        head, tokens = lines[k].split(), lines[k + 1].split()
-        names[int(head[0])] = head[9]
-        points2d[int(head[0])] = [(float(tokens[j]), float(tokens[j + 1])) for j in range(0, len(tokens), 3)]
-    photos = {i: cv2.imread(str(images / name))[..., ::-1] for i, name in names.items()}
-    rows = []
-    for line in (sparse / "points3D.txt").read_text().splitlines():
-        if line.startswith("#"):
-            rows.append(line)
-            continue
-        parts, track = line.split(), line.split()[8:]
-        seen = []
-        for j in range(0, len(track), 2):
-            image, index = int(track[j]), int(track[j + 1])
-            x, y = points2d[image][index]
-            photo = photos[image]
-            seen.append(photo[min(int(y), photo.shape[0] - 1), min(int(x), photo.shape[1] - 1)])
-        parts[4:7] = [str(int(c)) for c in np.clip(np.round(np.mean(np.asarray(seen, float), axis=0)), 0, 255)]
-        rows.append(" ".join(parts))
+    sys.path.insert(0, str(REPO))
+    from pipelines.scene.colmap import read_model
+    from pipelines.synth.colmap_text import TrackedPoint
+    from pipelines.synthesize import photo_colours
+
+    rec = read_model(sparse)
+    ids = sorted(rec.images)
+    photos = [cv2.imread(str(images / rec.images[i].name))[..., ::-1] for i in ids]
+    view = {image_id: k for k, image_id in enumerate(ids)}
+    point_ids = sorted(rec.points3D)
+    points = []
+    for pid in point_ids:
+        track = []
+        for element in rec.points3D[pid].track.elements:
+            x, y = rec.images[element.image_id].points2D[element.point2D_idx].xy
+            track.append((view[element.image_id], float(x), float(y)))
+        points.append(TrackedPoint(xyz=rec.points3D[pid].xyz, color=(0, 0, 0), track=tuple(track)))
+    for pid, point in zip(point_ids, photo_colours(points, photos)):
+        rec.points3D[pid].color = np.asarray(point.color, np.uint8)
     out.mkdir(parents=True, exist_ok=True)
-    for name in ("cameras.txt", "images.txt"):
-        (out / name).write_text((sparse / name).read_text())
-    (out / "points3D.txt").write_text("\n".join(rows) + "\n")
+    rec.write_text(str(out))
     return out
 
 

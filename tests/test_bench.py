@@ -301,6 +301,29 @@ def _bench_generalize():
     return module
 
 
+def test_the_ceilings_points_take_the_colour_of_the_photos_they_are_given(tmp_path: Path):
+    """bench_generalize's ceiling recolours the scene's points from the clean images as SfM would; given the
+    foggy photos instead it must give back the points synth wrote (their mean over the foggy photos), and
+    given the clean images, colours that differ from those (the fog is taken off the seed too)."""
+    import pycolmap
+
+    from pipelines.synthesize import SynthConfig, run as synth
+
+    bench = _bench_generalize()
+    scene = synth(SynthConfig(out=tmp_path / "scene", preset="fog", views=6, size=(64, 48), gt="test"))
+
+    def colours(sparse: Path) -> dict[int, tuple[int, ...]]:
+        rec = pycolmap.Reconstruction()
+        rec.read_text(str(sparse))
+        return {i: tuple(int(c) for c in p.color) for i, p in rec.points3D.items()}
+
+    original = colours(scene / "sparse" / "0")
+    foggy = colours(bench.recoloured_model(scene / "sparse" / "0", scene / "images", tmp_path / "foggy"))
+    clean = colours(bench.recoloured_model(scene / "sparse" / "0", scene / "gt" / "clean", tmp_path / "clean"))
+    assert len(original) > 50 and foggy == original
+    assert sum(clean[i] != original[i] for i in original) > 0.9 * len(original)
+
+
 def test_generalize_splits_the_oracle_gap_at_the_clean_photo_ceiling():
     """bench_generalize --ceiling: 3dgs trained on the clean photos splits the oracle gap into the backbone's
     part (oracle − ceiling) and the medium's (ceiling − hybrid); the ceiling's own eval, whose photos are
