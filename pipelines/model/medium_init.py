@@ -276,13 +276,14 @@ def _box_means(integral: np.ndarray, x: np.ndarray, y: np.ndarray, r: np.ndarray
     return total / area
 
 
-def _track_observations(dataset, views: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _track_observations(dataset, views: list[int], footprint_px: float = _FOOTPRINT_PX
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(distance [N], colour [N, 3], track index [N]) of every SfM observation in ``views``.
 
     A surface's colour in a photo is its texture averaged over the pixel's footprint, which grows with
     the distance: read at single pixels, far views of a point look like its surroundings' mean colour,
     which a fit takes for haze. So every observation of one point averages the same patch of surface:
-    a square window whose half-width is _FOOTPRINT_PX pixels in the point's farthest view and
+    a square window whose half-width is ``footprint_px`` pixels in the point's farthest view and
     proportionally more (d_max / d) in nearer ones.
     """
     wanted = set(views)
@@ -299,7 +300,7 @@ def _track_observations(dataset, views: list[int]) -> tuple[np.ndarray, np.ndarr
     track, view = table[:, 0].astype(int), table[:, 1].astype(int)
     footprint = np.zeros(int(track.max()) + 1)
     np.maximum.at(footprint, track, table[:, 5])
-    radius = _FOOTPRINT_PX * footprint[track] / table[:, 5]  # pixels, ≥ _FOOTPRINT_PX
+    radius = footprint_px * footprint[track] / table[:, 5]  # pixels, ≥ footprint_px
     colour = np.zeros((len(table), 3))
     for v in np.unique(view):
         sel = view == v
