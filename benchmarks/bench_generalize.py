@@ -6,6 +6,8 @@ the oracle and the ceiling, median and worst per family.
     .venv/bin/python benchmarks/bench_generalize.py --scenes fog-dark-sky,water-murky --models hybrid
     .venv/bin/python benchmarks/bench_generalize.py --full              # the record: 320×240, 30 views, 3000 steps
     .venv/bin/python benchmarks/bench_generalize.py --train-args "--medium-tv 0"   # a change, on every scene
+    .venv/bin/python benchmarks/bench_generalize.py --jitter 0.1 --models hybrid --tag affine \
+        --train-args "--appearance affine"          # photos of changing exposure, runs kept as hybrid-affine
 
 A setting tuned on the scenes of one renderer is tuned to that renderer, so every default is judged on
 three families at once (``FAMILY``):
@@ -199,6 +201,33 @@ def recoloured_model(sparse: Path, images: Path, out: Path) -> Path:
     return out
 
 
+def jittered_workspace(scene: Path, work: Path, sigma: float, seed: int = 0) -> Path:
+    """A workspace whose photos are the scene's times a per-view RGB gain exp(N(0, sigma²)) (clipped, 8-bit;
+    `synth --exposure-jitter`'s model, put on any family's photos after the fact), with the same poses and
+    points, the points coloured by the jittered photos; the gains in ``jitter-S-SEED/exposure.json`` beside ``work``."""
+    import cv2
+    import numpy as np
+
+    base = work.parent / f"jitter-{sigma:g}-{seed}"
+    images = base / "images"
+    if not (base / "exposure.json").exists():
+        images.mkdir(parents=True, exist_ok=True)
+        rng = np.random.default_rng(seed)
+        gains = {}
+        for path in sorted((scene / "images").iterdir()):
+            gain = np.exp(rng.normal(0.0, sigma, 3))
+            photo = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)[..., ::-1].astype(np.float64) / 255.0
+            cv2.imwrite(str(images / path.name),
+                        np.round(np.clip(photo * gain, 0, 1) * 255).astype(np.uint8)[..., ::-1].copy())
+            gains[path.name] = [float(g) for g in gain]
+        (base / "exposure.json").write_text(json.dumps({"sigma": sigma, "seed": seed, "gains": gains}))
+    sparse = recoloured_model(scene / "sparse" / "0", images, base / "sparse")
+    jittered = base / "work"
+    _cli("calibrate", str(images), "-o", str(jittered), "--colmap", str(sparse))
+    _cli("seed", str(jittered))
+    return jittered
+
+
 def clean_workspace(scene: Path, work: Path) -> Path:
     """A workspace whose photos are the scene's clean images (gt/clean), with the same poses and points, the
     points coloured by the clean images (as SfM on them would colour them; the scene's own points carry the
@@ -211,19 +240,22 @@ def clean_workspace(scene: Path, work: Path) -> Path:
 
 
 def train_and_score(scene: Path, work: Path, kind: str, model: str, steps: int, seed: int, extra: list[str],
-                    reuse: bool) -> dict[str, object]:
+                    reuse: bool, run: str | None = None) -> dict[str, object]:
     medium = [] if model in ("3dgs", "nerf") else ["--medium", "water" if kind == "water" else "fog"]
+    run = run or model
     t0 = time.perf_counter()
-    _cli("train", str(work), "--model", model, "--run", model, "--max-steps", str(steps), "--seed", str(seed),
+    _cli("train", str(work), "--model", model, "--run", run, "--max-steps", str(steps), "--seed", str(seed),
          "--eval-every", "0", "--checkpoint-every", str(steps), *medium, *extra, *([] if reuse else ["--force"]))
     wall = time.perf_counter() - t0
-    _cli("eval", str(work), "--run", model, "--gt", str(scene / "gt"), "--no-lpips", "--force")
-    metrics = json.loads((work / "eval" / model / "metrics.json").read_text())
-    manifest = json.loads((work / "train" / model / "manifest.json").read_text())
+    _cli("eval", str(work), "--run", run, "--gt", str(scene / "gt"), "--no-lpips", "--force")
+    metrics = json.loads((work / "eval" / run / "metrics.json").read_text())
+    manifest = json.loads((work / "train" / run / "manifest.json").read_text())
     return {"test_psnr": metrics.get("psnr"), "clean_surfaces": metrics.get("gt_clean_psnr_surfaces"),
             "clean_seen": metrics.get("gt_clean_psnr_seen"), "clean": metrics.get("gt_clean_psnr"), "absrel": metrics.get("gt_depth_absrel"),
             "airlight_err": metrics.get("airlight_err"),
             "airlight_err_effective": metrics.get("airlight_err_effective"), "oracle_surfaces": metrics.get("gt_oracle_psnr_surfaces"),
+            "color_var": metrics.get("color_var"), "depth_var": metrics.get("depth_var"),
+            "delta_psnr": metrics.get("delta_psnr"), "run": run,
             "train_s": manifest["result"]["train_s"], "wall_s": round(wall, 1),
             "step_ms": round(1000 * manifest["result"]["train_s"] / max(manifest["result"]["steps"], 1), 2)}
 
@@ -337,6 +369,11 @@ def main() -> None:
     parser.add_argument("--ceiling", action="store_true", help="also train 3dgs on the clean images (gt/clean): "
                                                                    "the backbone's own limit, beside the oracle")
     parser.add_argument("--out", type=Path, default=None, help="also append the JSON lines to this file")
+    parser.add_argument("--tag", default="", help="name the runs of the models with a medium <model>-TAG, so that "
+                                                  "runs of other --train-args on a scene are kept beside them")
+    parser.add_argument("--jitter", type=float, default=0.0, help="multiply every photo by a per-view RGB gain "
+                                                                   "exp(N(0, S²)) (a camera whose exposure and "
+                                                                   "white balance change), every model trained on them")
     args = parser.parse_args()
     mode = "full" if args.full else "sweep"
     steps = args.steps or MODES[mode][2]
@@ -355,8 +392,11 @@ def main() -> None:
     for name in names:
         kind = SCENES[name][0]
         scene, work = make_scene(args.cache, name, mode)
+        if args.jitter > 0:
+            work = jittered_workspace(scene, work, args.jitter)
+        medium_run = {m: f"{m}-{args.tag}" if args.tag and m not in ("3dgs", "nerf") else m for m in models}
         rows = {m: train_and_score(scene, work, kind, m, steps, args.seed, extra if m not in ("3dgs", "nerf") else [],
-                                   m in reuse) for m in models}
+                                   m in reuse, medium_run[m]) for m in models}
         if args.ceiling:
             ceiling = train_and_score(scene, clean_workspace(scene, work), kind, "3dgs", steps, args.seed, [],
                                       "ceiling" in reuse)
@@ -371,7 +411,7 @@ def main() -> None:
             if chosen:
                 _emit(summary(kind, chosen, fam), args.out)
     _emit({"bench": "generalize_run", "mode": mode, "steps": steps, "scenes": len(lines), "models": models,
-           "ceiling": args.ceiling, "train_args": args.train_args, "wall_min": round((time.perf_counter() - t0) / 60, 1)}, args.out)
+           "ceiling": args.ceiling, "train_args": args.train_args, "tag": args.tag, "jitter": args.jitter, "wall_min": round((time.perf_counter() - t0) / 60, 1)}, args.out)
 
 
 def _emit(line: dict, out: Path | None) -> None:

@@ -78,7 +78,7 @@ def main() -> None:
         extent = scene_extent(dataset)
         sigmas = np.concatenate([[0.0], np.geomspace(1e-3, 10.0, 80) / extent])
         for footprint in (float(f) for f in args.footprint.split(",")):
-            dist, colour, track = medium_init._track_observations(dataset, dataset.split("train"), footprint)
+            dist, colour, track, _ = medium_init.track_observations(dataset, dataset.split("train"), footprint)
             fit = medium_init.fit_from_tracks(dist, colour, track, sigmas)
             explained = 1 - fit.residual ** 2 / np.maximum(fit.residual_clear ** 2, 1e-30)
             line = {"bench": "medium_start", "scene": root.name, "workspace": args.workspace, "footprint_px": footprint,

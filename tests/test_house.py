@@ -380,7 +380,8 @@ def test_models_options_come_from_their_specs_once():
     from pipelines.model.registry import SPECS
     from scattercli.commands.train import MODEL_FLAGS
 
-    assert [flag.name for _, flag in SPECS["3dgs"].flags()] == ["--appearance", "--appearance-lr", "--appearance-pull"]
+    assert [flag.name for _, flag in SPECS["3dgs"].flags()] == ["--appearance", "--appearance-lr", "--appearance-pull",
+                                                                "--appearance-init"]
     assert set(MODEL_FLAGS["--appearance"].fields) == {"3dgs", "hybrid", "full"}
     assert set(MODEL_FLAGS["--medium"].fields) == {"hybrid", "full"}
     assert set(MODEL_FLAGS["--no-hl"].fields) == {"full"}

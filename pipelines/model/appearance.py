@@ -26,15 +26,22 @@ import torch
 from torch import Tensor
 
 APPEARANCES = ("none", "affine")
+APPEARANCE_INITS = ("tracks", "identity")
 
 
 class ViewAppearance:
     """[M_v | b_v] of each training view, from one [V, 3, 4] parameter of raw deviations."""
 
-    def __init__(self, views: list[int], device: torch.device | str = "cpu"):
+    def __init__(self, views: list[int], device: torch.device | str = "cpu", gains: dict | None = None):
+        """``gains`` (view -> RGB gain [3], e.g. `view_gains.estimate_view_gains`): each map starts at
+        diag(g_v) (centred: at diag(g_v / mean g)); the identity without."""
         self.views = [int(v) for v in views]
         self.slot = {v: k for k, v in enumerate(self.views)}
-        self.deviation = torch.nn.Parameter(torch.zeros(len(self.views), 3, 4, device=device))
+        start = torch.zeros(len(self.views), 3, 4)
+        for k, v in enumerate(self.views):
+            if gains is not None and v in gains:
+                start[k, :, :3] = torch.diag(torch.as_tensor(gains[v], dtype=torch.float32) - 1.0)
+        self.deviation = torch.nn.Parameter(start.to(device))
 
     @property
     def params(self) -> list[torch.nn.Parameter]:

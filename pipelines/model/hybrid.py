@@ -44,7 +44,7 @@ from .medium_init import dehazed_track_colours, initial_medium, up_direction
 from .medium_native import KERNELS
 from .medium_native import total_variation as native_total_variation
 from .medium_view import EVALUATIONS
-from .splat import GaussianSplatModel, SplatOptions
+from .splat import GaussianSplatModel, SplatOptions, start_gains
 
 
 FAR_MARGIN = 1.5  # the far bound is at least this many times the farthest seed point's distance
@@ -354,14 +354,15 @@ def farthest_point(dataset, points: np.ndarray) -> float:
     return float(max(np.linalg.norm(pts - c, axis=1).max() for c in centers))
 
 
-def _dehaze_seed(params: dict[str, Tensor], dataset, start: MediumInit, extent: float) -> None:
+def _dehaze_seed(params: dict[str, Tensor], dataset, start: MediumInit, extent: float,
+                 gains: dict[int, np.ndarray] | None = None) -> None:
     """The seed Gaussians that sit on an SfM point take that point's colour dehazed by the starting medium
     (`medium_init.dehazed_track_colours`); the others keep theirs."""
     from scipy.spatial import cKDTree
 
     from ..io.ply import rgb_to_sh_dc
 
-    xyz, clean = dehazed_track_colours(dataset, start)
+    xyz, clean = dehazed_track_colours(dataset, start, gains)
     if not len(xyz):
         return
     means = params["means"].detach().cpu().double().numpy()
@@ -379,13 +380,17 @@ def build_hybrid(init: GaussianPly, dataset, cfg, model_class: type = HybridMode
     params = G.params_from_ply(init, cfg.max_sh_degree)
     extent = scene_extent(dataset)
     center, half = scene_box(dataset, init.means)
-    start = initial_medium(dataset, mcfg)
+    # --appearance affine: each photo's gain comes out of the colours the medium and the seed start from
+    gains = start_gains(dataset, dataset.split("train"), mcfg)
+    start = initial_medium(dataset, mcfg, gains)
     if mcfg.seed_colours == "dehazed" and dataset.images:
-        _dehaze_seed(params, dataset, start, extent)
+        _dehaze_seed(params, dataset, start, extent, gains)
     field = MediumField(mcfg.kind, center, half, mcfg.resolution, sigma_unit=1.0 / extent, init=start,
                         up=up_direction(dataset), kernel=mcfg.kernel)
-    return model_class(params, extent, cfg.learning_rates, field, mcfg, start,
-                       reach=farthest_point(dataset, init.means), **extra)
+    model = model_class(params, extent, cfg.learning_rates, field, mcfg, start,
+                        reach=farthest_point(dataset, init.means), **extra)
+    model.start_gains = gains
+    return model
 
 
 SPEC = ModelSpec(name="hybrid", summary="ScatterSplatting: Gaussians for surfaces plus the volumetric medium",

@@ -32,6 +32,7 @@ per scene extent; without SfM tracks σ starts there too (A still from haze-line
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -276,9 +277,20 @@ def _box_means(integral: np.ndarray, x: np.ndarray, y: np.ndarray, r: np.ndarray
     return total / area
 
 
-def _track_observations(dataset, views: list[int], footprint_px: float = _FOOTPRINT_PX
-                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(distance [N], colour [N, 3], track index [N]) of every SfM observation in ``views``.
+class TrackObservations(NamedTuple):
+    """Every SfM observation of some views: camera-to-point distance [N], colour [N, 3], track index [N],
+    view index [N]."""
+
+    distance: np.ndarray
+    colour: np.ndarray
+    track: np.ndarray
+    view: np.ndarray
+
+
+def track_observations(dataset, views: list[int], footprint_px: float = _FOOTPRINT_PX,
+                       gains: dict[int, np.ndarray] | None = None) -> TrackObservations:
+    """Every SfM observation in ``views``, its colour read from the photo (divided by the view's RGB gain
+    where ``gains`` gives one: `view_gains.estimate_view_gains`).
 
     A surface's colour in a photo is its texture averaged over the pixel's footprint, which grows with
     the distance: read at single pixels, far views of a point look like its surroundings' mean colour,
@@ -295,7 +307,7 @@ def _track_observations(dataset, views: list[int], footprint_px: float = _FOOTPR
                 d = float(np.linalg.norm(tr.xyz - view.center))
                 rows.append((k, int(v), float(q[0]), float(q[1]), d, d / float(view.K[0, 0])))
     if not rows:
-        return np.zeros(0), np.zeros((0, 3)), np.zeros(0, int)
+        return TrackObservations(np.zeros(0), np.zeros((0, 3)), np.zeros(0, int), np.zeros(0, int))
     table = np.array(rows)
     track, view = table[:, 0].astype(int), table[:, 1].astype(int)
     footprint = np.zeros(int(track.max()) + 1)
@@ -308,7 +320,9 @@ def _track_observations(dataset, views: list[int], footprint_px: float = _FOOTPR
         integral = np.zeros((image.shape[0] + 1, image.shape[1] + 1, 3))
         integral[1:, 1:] = image.cumsum(0).cumsum(1)
         colour[sel] = _box_means(integral, table[sel, 2], table[sel, 3], radius[sel])
-    return table[:, 4], colour, track
+        if gains is not None and int(v) in gains:
+            colour[sel] /= np.asarray(gains[int(v)], np.float64)
+    return TrackObservations(table[:, 4], colour, track, view)
 
 
 def _hazelines_sigma(dataset, picks: list[int], shrunk: dict, airlight: np.ndarray, kind: str,
@@ -343,8 +357,9 @@ def _hazelines_sigma(dataset, picks: list[int], shrunk: dict, airlight: np.ndarr
     return np.full(3, default_sigma)
 
 
-def initial_medium(dataset, cfg) -> MediumInit:
-    """The starting airlight and extinction for ``cfg`` (the hybrid options) on ``dataset``."""
+def initial_medium(dataset, cfg, gains: dict[int, np.ndarray] | None = None) -> MediumInit:
+    """The starting airlight and extinction for ``cfg`` (the hybrid options) on ``dataset``; ``gains`` (view
+    index -> RGB gain) are divided out of the photos' track colours before the track fit."""
     extent = scene_extent(dataset)
     train_idx = dataset.split("train")
     # a dataset loaded without its photos (rendering a trained run) starts from the defaults
@@ -367,7 +382,7 @@ def initial_medium(dataset, cfg) -> MediumInit:
     # water without the two-extinction fit: the same one-extinction fit as fog (β_B = β_D, the veil as its
     # airlight), which on the sweep's water gives β_D within 16 % where haze-lines gives half of it
     if cfg.init == "tracks" and cfg.kind in ("fog", "water") and not water_tracks:
-        dist, colour, track = _track_observations(dataset, train_idx)
+        dist, colour, track, _ = track_observations(dataset, train_idx, gains=gains)
         if len(dist):
             # candidate σ: 0 and 80 log-spaced values from 10⁻³ to 10 per scene extent
             fit = fit_from_tracks(dist, colour, track, np.concatenate([[0.0], np.geomspace(1e-3, 10.0, 80) / extent]))
@@ -381,7 +396,7 @@ def initial_medium(dataset, cfg) -> MediumInit:
                 source = f"the tracks ({fit.tracks} points, {fit.observations} observations)"
     sigma_back = None
     if cfg.init == "tracks" and water_tracks:
-        dist, colour, track = _track_observations(dataset, train_idx)
+        dist, colour, track, _ = track_observations(dataset, train_idx, gains=gains)
         if len(np.unique(track)) >= MIN_FIT_TRACKS:
             fit = fit_water_from_tracks(dist, colour, track, np.geomspace(1e-3, 10.0, 40) / extent)
             there = fit.residual ** 2 < (1 - _CLEAR_GAIN) * fit.residual_clear ** 2
@@ -404,17 +419,18 @@ def initial_medium(dataset, cfg) -> MediumInit:
                       sun_dir=up, background=tuple(float(a) for a in np.clip(airlight, 0.01, 0.99)))
 
 
-def dehazed_track_colours(dataset, start: MediumInit) -> tuple[np.ndarray, np.ndarray]:
+def dehazed_track_colours(dataset, start: MediumInit, gains: dict[int, np.ndarray] | None = None
+                          ) -> tuple[np.ndarray, np.ndarray]:
     """(xyz [K, 3], clean colour [K, 3]) of the SfM points seen in ≥ 2 training views, each point's colour
     taken out of the starting medium: per channel, the least-squares J of its observations
     I_n = J τ_D,n + A (1 − τ_B,n), τ = e^{−σ d_n} (d_n the camera-to-point distance),
 
         J = Σ_n τ_D,n (I_n − A (1 − τ_B,n)) / Σ_n τ_D,n²,
 
-    clipped to [0, 1]. An SfM point's own colour is what the photos show of it, the medium included: a seed
+    clipped to [0, 1] (each photo's colours divided by its view's RGB gain where ``gains`` gives one). An SfM point's own colour is what the photos show of it, the medium included: a seed
     that starts from it starts with the haze in the Gaussians, and the first steps then thin the medium to
     match instead of clearing the colours (measured: docs/results.md, issue 33)."""
-    dist, colour, track = _track_observations(dataset, dataset.split("train"))
+    dist, colour, track, _ = track_observations(dataset, dataset.split("train"), gains=gains)
     if not len(dist):
         return np.zeros((0, 3)), np.zeros((0, 3))
     counts = np.bincount(track, minlength=len(dataset.tracks))

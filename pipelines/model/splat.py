@@ -11,7 +11,7 @@ from torch import Tensor
 from ..io.ply import GaussianPly
 from ..raster import Camera, GaussianParams, rasterize
 from . import gaussians as G
-from .appearance import APPEARANCES, ViewAppearance
+from .appearance import APPEARANCE_INITS, APPEARANCES, ViewAppearance
 from .base import ModelHooks, ModelOptions, ModelSpec, Render, option
 from .gaussians import GaussianLearningRates, scene_extent
 
@@ -27,14 +27,36 @@ class SplatOptions(ModelOptions):
                                   "decayed 10× over the run.")
     appearance_pull: float = option(1e-2, "--appearance-pull", "Weight of the L2 pull of each colour map "
                                     "toward the identity.")
+    appearance_init: str = option("tracks", "--appearance-init", "Where the colour maps start: each view's RGB "
+                                  "gain read off the SfM tracks, also divided out of the colours the medium "
+                                  "and the seed start from (tracks), or the identity.",
+                                  choices=APPEARANCE_INITS)
 
     def check(self) -> None:
         if self.appearance not in APPEARANCES:
             raise ValueError(f"--appearance must be one of {', '.join(APPEARANCES)}, got {self.appearance!r}")
         if not self.appearance_lr > 0:
             raise ValueError(f"--appearance-lr must be positive, got {self.appearance_lr}")
+        if self.appearance_init not in APPEARANCE_INITS:
+            raise ValueError(f"--appearance-init must be one of {', '.join(APPEARANCE_INITS)}, "
+                             f"got {self.appearance_init!r}")
         if self.appearance_pull < 0:
             raise ValueError(f"--appearance-pull must be ≥ 0, got {self.appearance_pull}")
+
+
+def start_gains(dataset, train_views: list[int], options: SplatOptions) -> dict[int, Any] | None:
+    """The training views' RGB gains the colour maps start at (`view_gains.estimate_view_gains`), or None:
+    ``--appearance none``, ``--appearance-init identity``, or a dataset loaded without its photos."""
+    if options.appearance != "affine" or options.appearance_init != "tracks" or not dataset.images:
+        return None
+    from ..common.console import info
+    from .view_gains import estimate_view_gains
+
+    gains = estimate_view_gains(dataset, train_views)
+    spread = max(float(abs(g - 1).max()) for g in gains.values()) if gains else 0.0
+    info(f"train: per-view RGB gains of {len(gains)} training views read off the SfM tracks "
+         f"(at most {100 * spread:.1f} % from their mean); the colour maps start there")
+    return gains
 
 
 class GaussianSplatModel(ModelHooks):
@@ -49,6 +71,8 @@ class GaussianSplatModel(ModelHooks):
         G.check_params(params)
         self.splat_options = options or SplatOptions()
         self.appearance: ViewAppearance | None = None  # made by attach() with --appearance affine
+        # view index -> RGB gain the maps start at (`view_gains`); estimated in attach() unless the build did
+        self.start_gains: dict[int, Any] | None = None
         self._view_names: dict[int, str] = {}
         self.gaussians = torch.nn.ParameterDict({k: torch.nn.Parameter(params[k].contiguous()) for k in G.PARAM_NAMES})
         self.extent = float(extent)
@@ -71,7 +95,10 @@ class GaussianSplatModel(ModelHooks):
 
     def attach(self, dataset, train_views: list[int]) -> None:
         if self.splat_options.appearance == "affine":
-            self.appearance = ViewAppearance(train_views, self.device)
+            gains = self.start_gains
+            if gains is None:
+                gains = start_gains(dataset, train_views, self.splat_options)
+            self.appearance = ViewAppearance(train_views, self.device, gains=gains)
             self._view_names = {int(v): dataset.views[v].name for v in train_views}
 
     def photo(self, render: Render, view: int) -> Tensor:
