@@ -318,6 +318,27 @@ def test_rfft_path_equals_full_fft_definition(shape, cutoff):
     assert float(got32) == pytest.approx(float(expected), rel=1e-5)
 
 
+@pytest.mark.parametrize("shape, dtype", [((148, 197), torch.float32), ((120, 160), F64), ((37, 53), F64)])
+def test_frequency_loss_from_the_low_band_equals_the_fft_form_in_value_and_gradient(shape, dtype):
+    """L_FR from the low band's few DFT coefficients and Parseval against its FFT form (`band_energy`, the
+    whole spectrum), on a photo-sized prime width and smaller images: values and gradients."""
+    gen = torch.Generator().manual_seed(shape[1])
+    smooth = torch.nn.functional.interpolate(torch.rand(1, 3, 8, 8, generator=gen, dtype=F64), size=shape,
+                                             mode="bilinear", align_corners=False)[0].permute(1, 2, 0)
+    surface = (0.6 * smooth + 0.1 * torch.rand(*shape, 3, generator=gen, dtype=F64)).to(dtype).requires_grad_()
+    medium = (0.3 * smooth + 0.02 * torch.rand(*shape, 3, generator=gen, dtype=F64)).to(dtype).requires_grad_()
+    got = frequency_loss(surface, medium)
+    assert got.dtype == dtype
+    (g_surface, g_medium) = torch.autograd.grad(got, (surface, medium))
+    s64, m64 = (t.detach().double().requires_grad_() for t in (surface, medium))
+    expected = band_energy(s64)[0] + band_energy(m64)[1]
+    (e_surface, e_medium) = torch.autograd.grad(expected, (s64, m64))
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    assert float(got.detach()) == pytest.approx(float(expected.detach()), rel=tol)
+    torch.testing.assert_close(g_surface.double(), e_surface, rtol=tol, atol=tol * float(e_surface.abs().max()))
+    torch.testing.assert_close(g_medium.double(), e_medium, rtol=tol, atol=tol * float(e_medium.abs().max()))
+
+
 def test_masks_exclude_dc_and_are_disjoint():
     low, high = frequency_masks(20, 20, 0.05)
     assert low.shape == (20, 20) and low.dtype == torch.float32

@@ -110,6 +110,44 @@ def band_energy(image: Tensor, cutoff: float = FREQUENCY_CUTOFF) -> tuple[Tensor
     return low, high
 
 
+@functools.lru_cache(maxsize=32)
+def _low_band_basis(height: int, width: int, cutoff: float, device: torch.device, dtype: torch.dtype
+                    ) -> tuple[Tensor, Tensor, Tensor] | None:
+    """The DFT factors of the rows and half-spectrum columns that hold every low-band bin: [cos | sin] [W, 2K]
+    over the columns k ≤ W/2 with f_x(k) ≤ r_c, [cos; sin] [2M, H] over the rows m with |f_y(m)| ≤ r_c, and
+    the low-band weights (mask × column multiplicity) [M, K] there. None where that rectangle is over a
+    quarter of the half spectrum (a cutoff that large: the FFT is cheaper)."""
+    with torch.inference_mode(False):
+        fy = torch.fft.fftfreq(height, dtype=torch.float64)
+        fx = torch.fft.rfftfreq(width, dtype=torch.float64)
+        rows = torch.nonzero(fy.abs() <= cutoff).flatten()
+        cols = torch.nonzero(fx <= cutoff).flatten()
+        if len(rows) * len(cols) * 4 > height * (width // 2 + 1):
+            return None
+        weights = _mask_tables(height, width, cutoff, torch.device("cpu"), torch.float64)["low_weighted"]
+        ang_x = 2 * torch.pi * torch.outer(torch.arange(width, dtype=torch.float64), cols.double()) / width
+        ang_y = 2 * torch.pi * torch.outer(rows.double(), torch.arange(height, dtype=torch.float64)) / height
+        out = (torch.cat([torch.cos(ang_x), torch.sin(ang_x)], 1), torch.cat([torch.cos(ang_y), torch.sin(ang_y)], 0),
+               weights[rows][:, cols])
+        return tuple(t.to(device=device, dtype=dtype).contiguous() for t in out)
+
+
+def _low_band_sum(images: Tensor, basis: tuple[Tensor, Tensor, Tensor]) -> Tensor:  # [B, H, W, C] -> [B]
+    """Σ over the low-band bins (full spectrum, all channels) of |F|², F the orthonormal 2-D DFT, from the
+    few low-band coefficients only: F(m, k) = Σ_y Σ_x e^{−2πi (m y / H + k x / W)} E(y, x) / √(HW), the
+    columns first (K ≪ W), then the rows."""
+    x_basis, y_basis, weights = basis
+    b, h, w, c = images.shape
+    k, m = weights.shape[1], weights.shape[0]
+    cols = (images.transpose(2, 3).reshape(b * h * c, w) @ x_basis).view(b, h, c, 2 * k)  # Σ_x cos, Σ_x sin
+    both = torch.einsum("mh,bhcj->bmcj", y_basis, cols)  # [B, 2M, C, 2K]
+    cc, cs = both[:, :m, :, :k], both[:, :m, :, k:]  # Σ cos_y cos_x E, Σ cos_y sin_x E
+    sc, ss = both[:, m:, :, :k], both[:, m:, :, k:]
+    real, imag = cc - ss, sc + cs  # e^{−i(θ+φ)}: real cos θ cos φ − sin θ sin φ, imag −(sin θ cos φ + cos θ sin φ)
+    power = (real * real + imag * imag).sum(dim=2)  # [B, M, K]
+    return (power * weights).sum(dim=(1, 2)) / (h * w)
+
+
 def frequency_loss(
     surface: Tensor,  # [H, W, 3] attenuated surface signal Î_surf
     medium: Tensor,  # [H, W, 3] medium signal Î_vol (back-scatter + background)
@@ -117,11 +155,32 @@ def frequency_loss(
 ) -> Tensor:  # []
     """L_FR = mean |F(Î_surf) ⊙ M_low|² + mean |F(Î_vol) ⊙ M_high|²: low frequencies belong to the medium,
     high ones to the surfaces (F orthonormal 2-D FFT per channel, means over all H·W·C bins).
+
+    The low band is a few rows and columns of the spectrum (r_c = 0.05: about 2 % of the bins), so both
+    parts are computed from those coefficients alone, by two small DFT products instead of an FFT of the
+    whole image (an FFT of a prime width, such as a 197-pixel photo, falls back to Bluestein's algorithm):
+    the high band by Parseval, Σ |F ⊙ M_high|² = Σ E² − Σ_c |F_c(0, 0)|² − Σ |F ⊙ M_low|², with
+    |F_c(0, 0)|² = (Σ E_c)² / (HW) (these two sums in float64: the high band is their small difference). The
+    same value as the FFT form (`band_energy`) to rounding. Cutoffs whose low band is over a quarter of the spectrum take the FFT.
     """
     if surface.shape != medium.shape or surface.dim() != 3:
         raise ValueError(f"surface and medium must both be [H, W, C], got {list(surface.shape)} "
                          f"and {list(medium.shape)}")
-    # both images in one transform (one FFT and one backward instead of two)
+    h, w, c = surface.shape
+    out_dtype = torch.float32 if surface.dtype in (torch.float16, torch.bfloat16) else surface.dtype
+    basis = _low_band_basis(int(h), int(w), float(cutoff), surface.device, out_dtype) if cutoff >= 0 else None
+    if basis is None:
+        return _frequency_loss_fft(surface, medium, cutoff)
+    low = _low_band_sum(torch.stack([surface, medium]).to(out_dtype), basis).double()  # [2]
+    # the medium's whole energy and its DC bins in float64: the high band is their small difference
+    m = medium.double()
+    dc = (m.sum(dim=(0, 1)) ** 2).sum() / (h * w)
+    high_medium = (m * m).sum() - dc - low[1]
+    return ((low[0] + high_medium) / (h * w * c)).to(out_dtype)
+
+
+def _frequency_loss_fft(surface: Tensor, medium: Tensor, cutoff: float) -> Tensor:
+    """L_FR by one rFFT of both images (large cutoffs)."""
     h, w, c = surface.shape
     both = torch.stack([surface, medium]).float() if surface.dtype in (torch.float16, torch.bfloat16) \
         else torch.stack([surface, medium])
