@@ -261,7 +261,10 @@ def train_and_score(scene: Path, work: Path, kind: str, model: str, steps: int, 
 
 
 def _round(value):
-    return round(value, 4) if isinstance(value, float) else value
+    """Four decimals, or four significant digits below 0.01 (the variances are of order 1e-4)."""
+    if not isinstance(value, float):
+        return value
+    return round(value, 4) if abs(value) >= 0.01 or value == 0 else float(f"{value:.4g}")
 
 
 def scene_line(name: str, kind: str, rows: dict[str, dict]) -> dict[str, object]:

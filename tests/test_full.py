@@ -317,3 +317,27 @@ def test_terms_read_only_training_anchors_and_eval_only_held_out_ones(tracked_fo
         dataset.tracks[k].pixels = dataset.tracks[k].pixels[::-1].copy()
     after_held = scores()
     assert after_held["color_var"] != before["color_var"] and after_held["depth_var"] != before["depth_var"]
+
+
+def test_full_is_more_consistent_than_hybrid_at_held_out_anchors(tracked_fog, tmp_path):
+    """CI-sized: on the 64×48 fog scene, 300 steps each with the defaults, `full`'s colour variance at the
+    held-out anchors (which no loss reads) is at least 15 % below `hybrid`'s and its depth variance below
+    too. Its test PSNR is held to what it is today, 0.52 dB below hybrid's (measured; issue 34's goal of
+    −0.1 dB is not met: the haze-line pull is what both buys the variance and costs the fit, docs/results.md)."""
+    from pipelines.evaluate import EvalConfig
+    from pipelines.evaluate import run as evaluate
+    from pipelines.train import TrainConfig
+    from pipelines.train import run as train
+
+    work = _copy(tracked_fog, tmp_path / "work")
+    scores = {}
+    for model in ("hybrid", "full"):
+        train(TrainConfig(work=work, model=model, run_name=model, max_steps=300, eval_every=0, log_every=100,
+                          checkpoint_every=300, backend=BACKEND))
+        out = evaluate(EvalConfig(work=work, run_name=model, lpips=False, backend=BACKEND))
+        scores[model] = json.loads((out / "metrics.json").read_text())
+    hybrid, full = scores["hybrid"], scores["full"]
+    assert hybrid["anchors"] == full["anchors"] > 40
+    assert full["color_var"] <= 0.85 * hybrid["color_var"], (full["color_var"], hybrid["color_var"])
+    assert full["depth_var"] < hybrid["depth_var"], (full["depth_var"], hybrid["depth_var"])
+    assert full["psnr"] >= hybrid["psnr"] - 0.7, (full["psnr"], hybrid["psnr"])

@@ -56,6 +56,41 @@ def test_shared_colour_is_the_least_squares_point_of_the_haze_lines():
     assert not shared.requires_grad
 
 
+def test_shared_colour_is_the_least_squares_point_under_water_with_two_extinctions():
+    """Water (SeaThru): I_v = J e^{−β_D d_v} + B∞ (1 − e^{−β_B d_v}) with β_B ≠ β_D per channel, so a
+    view's observations do not lie on one line toward one airlight. J* (given τ_D as the transmission and
+    the back-scatter as S) still equals a numerical minimiser of Σ_v ‖I_v − S_v − τ_D,v J‖²: the form is
+    linear in J whatever the two rates, so SPEC §3's J* needs no water form."""
+    gen = torch.Generator().manual_seed(5)
+    anchors, views = 6, 5
+    beta_d, beta_b = torch.tensor([0.5, 0.2, 0.15], dtype=F64), torch.tensor([0.3, 0.35, 0.25], dtype=F64)
+    veil = torch.tensor([0.05, 0.3, 0.4], dtype=F64)
+    distance = 0.5 + 4 * torch.rand(anchors, views, 1, generator=gen, dtype=F64)
+    t_d, t_b = torch.exp(-beta_d * distance), torch.exp(-beta_b * distance)
+    backscatter = veil * (1 - t_b)
+    colour = 0.2 + 0.6 * torch.rand(anchors, 1, 3, generator=gen, dtype=F64)
+    observed = t_d * colour + backscatter + 0.02 * torch.randn(anchors, views, 3, generator=gen, dtype=F64)
+    valid = torch.ones(anchors, views, dtype=torch.bool)
+    valid[1, 0] = valid[4, 2] = False
+    shared = shared_clean_colour(observed, t_d, backscatter, valid)
+    for a in range(anchors):
+        seen = valid[a].nonzero().flatten()
+        J = torch.full((3,), 0.5, dtype=F64, requires_grad=True)
+        opt = torch.optim.LBFGS([J], lr=1.0, max_iter=200, tolerance_grad=1e-14, tolerance_change=1e-16)
+
+        def objective():
+            opt.zero_grad()
+            r = observed[a, seen] - backscatter[a, seen] - t_d[a, seen] * J
+            value = (r * r).sum()
+            value.backward()
+            return value
+
+        opt.step(objective)
+        unclipped = J.detach()
+        assert bool(((unclipped > 0) & (unclipped < 1)).all()), "pick values whose minimiser is in [0, 1]"
+        torch.testing.assert_close(shared[a], unclipped, rtol=0, atol=1e-7)
+
+
 def test_shared_colour_is_clipped_to_the_unit_cube_where_the_minimiser_lies_outside():
     # one channel's minimiser at 2.0 and one at −0.5: each channel is its own parabola, so the clip is the
     # constrained minimiser
