@@ -32,26 +32,33 @@ def _random_haze(seed: int, anchors: int = 5, views: int = 4):
 # --------------------------------------------------------------------------------------------------- J*
 
 
+def _lbfgs_minimiser(residual) -> torch.Tensor:  # [3]
+    """The J minimising Σ ‖residual(J)‖² by L-BFGS from J = 0.5 (asserted inside the unit cube, where the
+    closed form needs no clip)."""
+    J = torch.full((3,), 0.5, dtype=F64, requires_grad=True)
+    opt = torch.optim.LBFGS([J], lr=1.0, max_iter=200, tolerance_grad=1e-14, tolerance_change=1e-16)
+
+    def objective():
+        opt.zero_grad()
+        r = residual(J)
+        value = (r * r).sum()
+        value.backward()
+        return value
+
+    opt.step(objective)
+    found = J.detach()
+    assert bool(((found > 0) & (found < 1)).all()), "pick values whose minimiser is in [0, 1]"
+    return found
+
+
 def test_shared_colour_is_the_least_squares_point_of_the_haze_lines():
     """J* in closed form equals a numerical minimiser of Σ_v ‖I_v − A_v − α_v (J − A_v)‖² (SPEC §3)."""
     observed, _, alpha, backscatter, valid, airlight = _random_haze(0)
     shared = shared_clean_colour(observed, alpha, backscatter, valid)
     for a in range(valid.shape[0]):
         views = valid[a].nonzero().flatten()
-        J = torch.full((3,), 0.5, dtype=F64, requires_grad=True)
-        opt = torch.optim.LBFGS([J], lr=1.0, max_iter=200, tolerance_grad=1e-14, tolerance_change=1e-16)
         A = airlight[0, views]
-
-        def objective():
-            opt.zero_grad()
-            r = observed[a, views] - A - alpha[a, views] * (J - A)
-            value = (r * r).sum()
-            value.backward()
-            return value
-
-        opt.step(objective)
-        unclipped = J.detach()
-        assert bool(((unclipped > 0) & (unclipped < 1)).all()), "pick values whose minimiser is in [0, 1]"
+        unclipped = _lbfgs_minimiser(lambda J: observed[a, views] - A - alpha[a, views] * (J - A))
         torch.testing.assert_close(shared[a], unclipped, rtol=0, atol=1e-7)
     assert not shared.requires_grad
 
@@ -75,19 +82,7 @@ def test_shared_colour_is_the_least_squares_point_under_water_with_two_extinctio
     shared = shared_clean_colour(observed, t_d, backscatter, valid)
     for a in range(anchors):
         seen = valid[a].nonzero().flatten()
-        J = torch.full((3,), 0.5, dtype=F64, requires_grad=True)
-        opt = torch.optim.LBFGS([J], lr=1.0, max_iter=200, tolerance_grad=1e-14, tolerance_change=1e-16)
-
-        def objective():
-            opt.zero_grad()
-            r = observed[a, seen] - backscatter[a, seen] - t_d[a, seen] * J
-            value = (r * r).sum()
-            value.backward()
-            return value
-
-        opt.step(objective)
-        unclipped = J.detach()
-        assert bool(((unclipped > 0) & (unclipped < 1)).all()), "pick values whose minimiser is in [0, 1]"
+        unclipped = _lbfgs_minimiser(lambda J: observed[a, seen] - backscatter[a, seen] - t_d[a, seen] * J)
         torch.testing.assert_close(shared[a], unclipped, rtol=0, atol=1e-7)
 
 

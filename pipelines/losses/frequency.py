@@ -143,7 +143,8 @@ def _low_band_sum(images: Tensor, basis: tuple[Tensor, Tensor, Tensor]) -> Tenso
     both = torch.einsum("mh,bhcj->bmcj", y_basis, cols)  # [B, 2M, C, 2K]
     cc, cs = both[:, :m, :, :k], both[:, :m, :, k:]  # Σ cos_y cos_x E, Σ cos_y sin_x E
     sc, ss = both[:, m:, :, :k], both[:, m:, :, k:]
-    real, imag = cc - ss, sc + cs  # e^{−i(θ+φ)}: real cos θ cos φ − sin θ sin φ, imag −(sin θ cos φ + cos θ sin φ)
+    # e^{−i(θ+φ)} = cos θ cos φ − sin θ sin φ − i (sin θ cos φ + cos θ sin φ); |·|² ignores the sign
+    real, imag = cc - ss, sc + cs
     power = (real * real + imag * imag).sum(dim=2)  # [B, M, K]
     return (power * weights).sum(dim=(1, 2)) / (h * w)
 
@@ -161,7 +162,8 @@ def frequency_loss(
     whole image (an FFT of a prime width, such as a 197-pixel photo, falls back to Bluestein's algorithm):
     the high band by Parseval, Σ |F ⊙ M_high|² = Σ E² − Σ_c |F_c(0, 0)|² − Σ |F ⊙ M_low|², with
     |F_c(0, 0)|² = (Σ E_c)² / (HW) (these two sums in float64: the high band is their small difference). The
-    same value as the FFT form (`band_energy`) to rounding. Cutoffs whose low band is over a quarter of the spectrum take the FFT.
+    same value as the FFT form (`band_energy`) to rounding. Cutoffs whose low band is over a quarter of the
+    spectrum take the FFT.
     """
     if surface.shape != medium.shape or surface.dim() != 3:
         raise ValueError(f"surface and medium must both be [H, W, C], got {list(surface.shape)} "

@@ -427,9 +427,10 @@ def dehazed_track_colours(dataset, start: MediumInit, gains: dict[int, np.ndarra
 
         J = Σ_n τ_D,n (I_n − A (1 − τ_B,n)) / Σ_n τ_D,n²,
 
-    clipped to [0, 1] (each photo's colours divided by its view's RGB gain where ``gains`` gives one). An SfM point's own colour is what the photos show of it, the medium included: a seed
-    that starts from it starts with the haze in the Gaussians, and the first steps then thin the medium to
-    match instead of clearing the colours (measured: docs/results.md, issue 33)."""
+    clipped to [0, 1] (each photo's colours divided by its view's RGB gain where ``gains`` gives one). An
+    SfM point's own colour is what the photos show of it, the medium included: a seed that starts from it
+    starts with the haze in the Gaussians, and the first steps then thin the medium to match instead of
+    clearing the colours (measured: docs/results.md, issue 33)."""
     dist, colour, track, _ = track_observations(dataset, dataset.split("train"), gains=gains)
     if not len(dist):
         return np.zeros((0, 3)), np.zeros((0, 3))

@@ -29,15 +29,6 @@ MIN_VIEW_OBSERVATIONS = 20  # a view seen in fewer observations than this keeps 
 _DARK = 0.03  # observations darker than this (fitted or observed) say little about a ratio
 
 
-POWER = 4.0
-
-
-def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
-    order = np.argsort(values)
-    cum = np.cumsum(weights[order])
-    return float(values[order][np.searchsorted(cum, 0.5 * cum[-1])])
-
-
 def fit_view_gains(distance: np.ndarray, colour: np.ndarray, track: np.ndarray, view: np.ndarray,
                    sigmas: np.ndarray, rounds: int = 3, inner: int = 10) -> dict[int, np.ndarray]:
     """view index -> RGB gain [3] (mean 1 over the views given) of the observations (`TrackObservations`'
