@@ -84,7 +84,8 @@ def test_jittered_photos_give_their_gains_back_and_start_the_medium_as_unjittere
 
 def test_the_colour_maps_start_at_the_gains_and_only_with_affine_and_tracks(tmp_path):
     """``ViewAppearance(gains=...)`` starts each view's map at diag(g_v / mean g); `splat.start_gains` gives
-    gains only for ``--appearance affine`` with ``--appearance-init tracks`` and a dataset with photos."""
+    gains only for ``--appearance affine`` with ``--appearance-init tracks`` and a dataset with photos, and
+    not when the model is built for a checkpoint."""
     from pipelines.model.appearance import ViewAppearance
     from pipelines.model.splat import SplatOptions, start_gains
 
@@ -98,3 +99,9 @@ def test_the_colour_maps_start_at_the_gains_and_only_with_affine_and_tracks(tmp_
     assert start_gains(dataset, train, SplatOptions(appearance="affine", appearance_init="identity")) is None
     gains = start_gains(dataset, train, SplatOptions(appearance="affine"))
     assert sorted(gains) == sorted(train) and max(float(abs(g - 1).max()) for g in gains.values()) > 0.05
+    # render / eval build from options for a checkpoint, which holds the maps: no gains are read then
+    from pipelines.model.hybrid import HybridOptions
+
+    for options in (SplatOptions(appearance="affine"), HybridOptions(appearance="affine")):
+        assert start_gains(dataset, train, options.for_checkpoint()) is None
+    assert HybridOptions(appearance="affine").for_checkpoint().init == "default"

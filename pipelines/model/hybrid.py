@@ -151,7 +151,7 @@ class HybridOptions(SplatOptions):
 
     def for_checkpoint(self) -> "HybridOptions":
         # the checkpoint replaces the starting medium and the seed: no haze-lines pass, no dehazing of the seed
-        return replace(self, init="default", seed_colours="photo")
+        return replace(super().for_checkpoint(), init="default", seed_colours="photo")
 
 
 class HybridModel(GaussianSplatModel):

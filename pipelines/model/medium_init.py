@@ -419,6 +419,15 @@ def initial_medium(dataset, cfg, gains: dict[int, np.ndarray] | None = None) -> 
                       sun_dir=up, background=tuple(float(a) for a in np.clip(airlight, 0.01, 0.99)))
 
 
+def track_least_squares(track: np.ndarray, t: np.ndarray, y: np.ndarray, floor: float = 1e-12) -> np.ndarray:
+    """Per track k (``track`` [N], indices 0..K−1) and channel, the b_k minimising Σ_n (y_n − b_k t_n)²:
+    Σ t y / max(Σ t², ``floor``) over the track's observations (``t``, ``y`` [N, 3]) -> [K, 3]."""
+    count = int(track.max()) + 1 if len(track) else 0
+    num = np.stack([np.bincount(track, weights=t[:, c] * y[:, c], minlength=count) for c in range(3)], 1)
+    den = np.stack([np.bincount(track, weights=t[:, c] ** 2, minlength=count) for c in range(3)], 1)
+    return num / np.maximum(den, floor)
+
+
 def dehazed_track_colours(dataset, start: MediumInit, gains: dict[int, np.ndarray] | None = None
                           ) -> tuple[np.ndarray, np.ndarray]:
     """(xyz [K, 3], clean colour [K, 3]) of the SfM points seen in ≥ 2 training views, each point's colour
@@ -443,8 +452,6 @@ def dehazed_track_colours(dataset, start: MediumInit, gains: dict[int, np.ndarra
     t_d = np.exp(-dist[:, None] * sigma_d)  # [N, 3]
     veil = airlight * (1 - np.exp(-dist[:, None] * sigma_b))
     ids, inverse = np.unique(track, return_inverse=True)
-    num = np.stack([np.bincount(inverse, weights=t_d[:, c] * (colour[:, c] - veil[:, c])) for c in range(3)], 1)
-    den = np.stack([np.bincount(inverse, weights=t_d[:, c] ** 2) for c in range(3)], 1)
-    clean = np.clip(num / np.maximum(den, 1e-12), 0.0, 1.0)
+    clean = np.clip(track_least_squares(inverse, t_d, colour - veil), 0.0, 1.0)
     xyz = np.array([dataset.tracks[int(k)].xyz for k in ids], np.float64).reshape(-1, 3)
     return xyz, clean

@@ -43,6 +43,10 @@ class SplatOptions(ModelOptions):
         if self.appearance_pull < 0:
             raise ValueError(f"--appearance-pull must be ≥ 0, got {self.appearance_pull}")
 
+    def for_checkpoint(self) -> "SplatOptions":
+        # the checkpoint holds the colour maps: no gains to read off the tracks
+        return replace(self, appearance_init="identity")
+
 
 def start_gains(dataset, train_views: list[int], options: SplatOptions) -> dict[int, Any] | None:
     """The training views' RGB gains the colour maps start at (`view_gains.estimate_view_gains`), or None:

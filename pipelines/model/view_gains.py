@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from .gaussians import scene_extent
-from .medium_init import fit_from_tracks, track_observations
+from .medium_init import fit_from_tracks, track_least_squares, track_observations
 
 MIN_VIEW_OBSERVATIONS = 20  # a view seen in fewer observations than this keeps the mean gain
 _DARK = 0.03  # observations darker than this (fitted or observed) say little about a ratio
@@ -46,15 +46,12 @@ def fit_view_gains(distance: np.ndarray, colour: np.ndarray, track: np.ndarray, 
     if not len(distance) or not seen.any():
         return {int(v): gains[k] for k, v in enumerate(views)}
     _, track = np.unique(track, return_inverse=True)
-    n_tracks = int(track.max()) + 1
     for _ in range(rounds):
         fit = fit_from_tracks(distance, colour / gains[slot], track, sigmas)
         t = np.exp(-distance[:, None] * fit.sigma)  # [N, 3]
-        tt = np.stack([np.bincount(track, weights=t[:, c] ** 2, minlength=n_tracks) for c in range(3)], 1)
         for _ in range(inner):
-            y = colour / gains[slot] - fit.airlight
-            b = np.stack([np.bincount(track, weights=t[:, c] * y[:, c], minlength=n_tracks) for c in range(3)], 1)
-            fitted = fit.airlight + b[track] / np.maximum(tt[track], 1e-30) * t  # Î_n, gain-free
+            b = track_least_squares(track, t, colour / gains[slot] - fit.airlight, floor=1e-30)  # J_k − A
+            fitted = fit.airlight + b[track] * t  # Î_n, gain-free
             ok = (fitted > _DARK) & (colour > _DARK)
             ratio = np.log(np.where(ok, colour, 1.0)) - np.log(np.where(ok, fitted, 1.0))
             new = gains.copy()
