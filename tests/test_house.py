@@ -199,7 +199,7 @@ def test_every_module_imports_on_its_own():
 
 def test_files_and_loop_functions_stay_small():
     sources = [p for package in PACKAGES for p in (REPO / package).rglob("*.py")]
-    sources += sorted((REPO / "pipelines" / "raster" / "csrc").glob("*.[ch]*"))
+    sources += sorted(p for room in ("raster", "model") for p in (REPO / "pipelines" / room / "csrc").glob("*.[ch]*"))
     long_files = {str(p.relative_to(REPO)): n for p in sources if (n := len(p.read_text().splitlines())) > 600}
     assert long_files == {}
     loop = REPO / "pipelines" / "train" / "loop.py"

@@ -1,4 +1,6 @@
-"""Native CPU kernels of the medium (csrc/medium.cpp), with the plain-torch code of `medium` as their twin.
+"""Native CPU kernels of the medium (csrc/: medium.h, the shared maths and field lookup; field.cpp, integrate.cpp,
+radiance.cpp, lattice.cpp, prior.cpp, one file per stage; bindings.cpp), with the plain-torch code of `medium` as
+their twin.
 
 Three differentiable operations, each the same maths as its twin and tested against it forward and backward
 (tests/test_medium_native.py):
@@ -15,7 +17,9 @@ Three differentiable operations, each the same maths as its twin and tested agai
 - ``total_variation(grid)`` = ``losses.medium.total_variation``.
 
 The kernels run on CPU float32 tensors; everywhere else (CUDA, float64, coordinates that need a gradient) the
-twin runs. They are built on first use with the rasterizer's build (`raster.native.build_extension`).
+twin runs. They are built on first use with the rasterizer's build (`raster.native.build_extension`). The
+field is bound once: integrate and radiance pass its nine tensors to the kernels as one list
+(`_field_tensors`), which csrc/field.cpp checks and reads into the kernels' Field.
 
 Tolerance against the twin (float32 both): the sums run in another order, so results agree to float
 rounding, not bit for bit; the tests hold forward values to rtol 1e-5 and gradients to rtol 1e-4 of the
@@ -31,7 +35,11 @@ from torch import Tensor
 
 from ..raster.native import build_extension
 
-_SOURCES = [Path(__file__).with_name("csrc") / "medium.cpp"]
+_CSRC = Path(__file__).with_name("csrc")
+# medium.h, which they all include, is no source: ninja recompiles whatever includes it when it changes (the
+# depfiles torch's build writes), as for the rasterizer's rasterize.h
+_SOURCES = [_CSRC / name for name in (
+    "field.cpp", "integrate.cpp", "radiance.cpp", "lattice.cpp", "prior.cpp", "bindings.cpp")]
 KERNELS = ("auto", "native", "torch")
 
 
@@ -48,64 +56,65 @@ def _f32(t: Tensor) -> Tensor:
     return t.detach().to(torch.float32).contiguous()
 
 
+def _field_tensors(field) -> tuple[list[Tensor], tuple[float, bool]]:
+    """The field bound once: its tensors in the kernels' order (kFieldTensors in csrc/medium.h: raw grid, log σ
+    scales, height rate, ambient, sun radiance, unit sun direction, box centre, box half size, up), and the
+    constants (sigma_unit, water)."""
+    p = field.params
+    tensors = [p["grid"], p["log_sigma_scale"], p["height_rate"], field.ambient, field.sun_radiance,
+               field.sun_direction, field.box_center, field.box_half, field.up]
+    return tensors, (float(field.sigma_unit), field.kind == "water")
+
+
 class _Integrate(torch.autograd.Function):
+    # the inputs: constants, origins, dirs, t_nodes, then the field's nine tensors; gradients reach the first six
     @staticmethod
-    def forward(ctx, grid, scale, height_rate, ambient, sun, sun_dir, constants, origins, dirs, t_nodes):
-        center, half, up, sigma_unit, water = constants
-        args = [_f32(t) for t in (grid, scale, height_rate, ambient, sun, sun_dir, center, half, up)]
-        rays = [_f32(t) for t in (origins, dirs, t_nodes)]
-        trans_d, trans_b, scatter = load().integrate_forward(*args, sigma_unit, water, *rays,
-                                                             torch.get_num_threads())
-        ctx.args, ctx.rays, ctx.constants = args, rays, (sigma_unit, water)
+    def forward(ctx, constants, origins, dirs, t_nodes, *tensors):
+        ctx.field, ctx.constants = [_f32(t) for t in tensors], constants
+        ctx.rays = [_f32(t) for t in (origins, dirs, t_nodes)]
+        trans_d, trans_b, scatter = load().integrate_forward(ctx.field, *constants, *ctx.rays, torch.get_num_threads())
         return trans_d, trans_b, scatter
 
     @staticmethod
     def backward(ctx, g_trans_d, g_trans_b, g_scatter):
-        sigma_unit, water = ctx.constants
         shape = ctx.rays[2].shape + (3,)
 
         def dense(g):
             return torch.zeros(shape) if g is None else g.to(torch.float32).contiguous()
 
-        grads = load().integrate_backward(*ctx.args, sigma_unit, water, *ctx.rays, dense(g_trans_d),
-                                          dense(g_trans_b), dense(g_scatter), torch.get_num_threads())
-        return (*grads, None, None, None, None)
+        grads = load().integrate_backward(ctx.field, *ctx.constants, *ctx.rays, dense(g_trans_d), dense(g_trans_b),
+                                          dense(g_scatter), torch.get_num_threads())
+        return (None, None, None, None, *grads, None, None, None)  # grid, scale, height rate, ambient, sun, sun dir
 
 
 def integrate(field, origins: Tensor, dirs: Tensor, t_nodes: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """(τ_D, τ_B, S) of ``field.integrate`` through the fused kernel (the camera rays are constants)."""
-    p = field.params
-    constants = (field.box_center, field.box_half, field.up, float(field.sigma_unit), field.kind == "water")
-    trans_d, trans_b, scatter = _Integrate.apply(p["grid"], p["log_sigma_scale"], p["height_rate"], field.ambient,
-                                                 field.sun_radiance, field.sun_direction, constants, origins.detach(),
-                                                 dirs.detach(), t_nodes.detach())
+    tensors, constants = _field_tensors(field)
+    trans_d, trans_b, scatter = _Integrate.apply(constants, origins.detach(), dirs.detach(), t_nodes.detach(),
+                                                 *tensors)
     return trans_d, trans_b, scatter
 
 
 class _Radiance(torch.autograd.Function):
+    # the inputs: constants, points, omega_out, then the field's nine tensors; gradients reach the grid and the
+    # lights (the log σ scales and the height rate do not enter the radiance)
     @staticmethod
-    def forward(ctx, grid, ambient, sun, sun_dir, constants, points, omega_out):
-        scale, height_rate, center, half, up, sigma_unit, water = constants
-        args = [_f32(t) for t in (grid, scale, height_rate, ambient, sun, sun_dir, center, half, up)]
-        rays = [_f32(points), _f32(omega_out)]
-        ctx.args, ctx.rays, ctx.constants = args, rays, (sigma_unit, water)
-        return load().radiance_forward(*args, sigma_unit, water, *rays, torch.get_num_threads())
+    def forward(ctx, constants, points, omega_out, *tensors):
+        ctx.field, ctx.constants = [_f32(t) for t in tensors], constants
+        ctx.rays = [_f32(points), _f32(omega_out)]
+        return load().radiance_forward(ctx.field, *constants, *ctx.rays, torch.get_num_threads())
 
     @staticmethod
     def backward(ctx, grad):
-        sigma_unit, water = ctx.constants
-        grads = load().radiance_backward(*ctx.args, sigma_unit, water, *ctx.rays, grad.to(torch.float32).contiguous(),
-                                         torch.get_num_threads())
-        return (*grads, None, None, None)
+        g_grid, g_ambient, g_sun, g_dir = load().radiance_backward(
+            ctx.field, *ctx.constants, *ctx.rays, grad.to(torch.float32).contiguous(), torch.get_num_threads())
+        return None, None, None, g_grid, None, None, g_ambient, g_sun, g_dir, None, None, None
 
 
 def radiance(field, points: Tensor, omega_out: Tensor) -> Tensor:
     """``field.radiance``: L_s at points [P, 3] toward unit directions [P, V, 3] -> [P, V, 3] (constant points)."""
-    p = field.params
-    constants = (p["log_sigma_scale"], p["height_rate"], field.box_center, field.box_half, field.up,
-                 float(field.sigma_unit), field.kind == "water")
-    return _Radiance.apply(p["grid"], field.ambient, field.sun_radiance, field.sun_direction, constants,
-                           points.detach(), omega_out.detach())
+    tensors, constants = _field_tensors(field)
+    return _Radiance.apply(constants, points.detach(), omega_out.detach(), *tensors)
 
 
 class _Trilinear(torch.autograd.Function):

@@ -1,0 +1,40 @@
+// The field's tensors, bound once (kFieldTensors), read into the Field every stage samples.
+
+#include "medium.h"
+
+namespace sm {
+
+Field make_field(const std::vector<at::Tensor>& tensors, double sigma_unit, bool water) {
+  TORCH_CHECK(tensors.size() == kNumFieldTensors, "the medium field takes ", kNumFieldTensors, " tensors, got ",
+              tensors.size());
+  for (int i = 0; i < kNumFieldTensors; ++i) check_f32(tensors[i], kFieldTensors[i]);
+  const at::Tensor &grid = tensors[0], &scale = tensors[1], &height_rate = tensors[2], &ambient = tensors[3],
+                   &sun = tensors[4], &sun_dir = tensors[5], &center = tensors[6], &half = tensors[7],
+                   &up = tensors[8];
+  TORCH_CHECK(grid.dim() == 4, "grid must be [X, Y, Z, C]");
+  Field f;
+  f.grid = grid.data_ptr<float>();
+  for (int a = 0; a < 3; ++a) {
+    f.dims[a] = grid.size(a);
+    TORCH_CHECK(f.dims[a] >= 2, "the medium grid needs at least 2 nodes per axis");
+  }
+  f.channels = grid.size(3);
+  f.water = water;
+  const int n_sigma = water ? 6 : 3;
+  TORCH_CHECK(f.channels == n_sigma + 10 && f.channels <= kMaxChannels, "unexpected medium channel count");
+  TORCH_CHECK(scale.numel() == n_sigma, "log_sigma_scale must have ", n_sigma, " values");
+  for (int a = 0; a < n_sigma; ++a) f.scale[a] = scale.data_ptr<float>()[a];
+  f.height_rate = height_rate.data_ptr<float>()[0];
+  for (int a = 0; a < 3; ++a) {
+    f.ambient[a] = ambient.data_ptr<float>()[a];
+    f.sun[a] = sun.data_ptr<float>()[a];
+    f.sun_dir[a] = sun_dir.data_ptr<float>()[a];
+    f.center[a] = center.data_ptr<float>()[a];
+    f.half[a] = half.data_ptr<float>()[a];
+    f.up[a] = up.data_ptr<float>()[a];
+  }
+  f.sigma_unit = static_cast<float>(sigma_unit);
+  return f;
+}
+
+}  // namespace sm
