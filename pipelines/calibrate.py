@@ -10,7 +10,7 @@ SfM (pycolmap, in-process): optional enhancement of the photos for feature extra
 (pipelines.scene.enhance; the undistorted images are always the original pixels), a SIFT mask over
 burnt-in overlays (pipelines.scene.overlay), SIFT with settings for low contrast when the photos are,
 exhaustive or sequential matching with loop closure by retrieval (pipelines.scene.sequence), incremental
-mapping, a second pass with more features for the images the largest model lacks (pipelines.scene.sfm),
+mapping (with the global mapper where the incremental one splits a sequence), a second pass with more features for the images the largest model lacks (pipelines.scene.sfm),
 and undistortion of the largest model. The same photos and seed give the same
 poses to the last bit on the CPU (see the note in pipelines.scene.sfm); report.json records every choice.
 """
@@ -31,7 +31,7 @@ from .common.errors import UserError
 from .common.stage import StageContext, run_stage
 from .io.images import check_images, list_images
 from .scene import colmap as colmap_io
-from .scene import sfm
+from .scene import mapper, sfm
 
 MATCHERS = ("auto", "exhaustive", "sequential")
 OVERLAY_MODES = ("auto", "off")
@@ -49,6 +49,7 @@ class CalibrateConfig:
     work: Path
     colmap: Path | None = None  # import this model instead of running SfM
     matcher: str = "auto"  # auto: sequential on an ordered sequence, exhaustive otherwise
+    mapper: str = "auto"  # auto: incremental, and the global mapper where the incremental one splits
     enhance: str = "auto"  # feature extraction only: auto | none | wb | clahe | dehaze
     max_features: int = MAX_FEATURES
     second_pass: bool = True  # retry the images that did not register with permissive settings
@@ -102,6 +103,8 @@ def run(cfg: CalibrateConfig) -> Path:
 def _validate(cfg: CalibrateConfig) -> None:
     if cfg.device not in ("auto", "cpu", "cuda"):
         raise UserError(f"unknown device {cfg.device!r}; choose auto, cpu or cuda")
+    if cfg.mapper not in mapper.MAPPERS:
+        raise UserError(f"unknown mapper {cfg.mapper!r}; choose one of {', '.join(mapper.MAPPERS)}")
     if cfg.matcher not in MATCHERS:
         raise UserError(f"unknown matcher {cfg.matcher!r}; choose one of {', '.join(MATCHERS)}")
     from .scene.enhance import METHODS
@@ -149,10 +152,18 @@ def _run_sfm(cfg: CalibrateConfig, names: list[str], ctx: StageContext) -> dict:
     if overlay_masks is not None:
         opts = dataclasses.replace(opts, mask=overlay_masks)
     database = ctx.staging / "database.db"
-    extraction = sfm.sift_options(opts, profile, device)
+    sfm_dir = ctx.staging / ".sfm"
+    sfm_dir.mkdir()
+    # Features decided once (pipelines.scene.sfm): SIFT at the second pass's cap into a store, the first
+    # pass's subset into the database.
+    store = sfm_dir / "features.db"
+    stored = dataclasses.replace(opts, max_features=max(opts.max_features, sfm.SECOND_PASS_FEATURES))
+    extraction = sfm.sift_options(stored, profile, device)
     with ctx.timed("extract"):
+        sfm.insert_in_order(opts, names, feature_dir, store)
+        sfm.extract(stored, names, feature_dir, store, extraction, device, "extract features")
         sfm.insert_in_order(opts, names, feature_dir, database)
-        sfm.extract(opts, names, feature_dir, database, extraction, device, "extract features")
+        left_out = sfm.write_first_pass(store, database, names, opts.max_features, sfm.covariant(extraction))
     with ctx.timed("match"):
         matching = sfm.match_options(opts, device, guided=profile != "default")
         # The bag-of-words similarity serves both the auto choice and the loop closures: computed once, if at all.
@@ -163,24 +174,22 @@ def _run_sfm(cfg: CalibrateConfig, names: list[str], ctx: StageContext) -> dict:
                sfm.verification_options(opts), cfg.seed)
         choice["pairs"] = len(pairs)
 
-    sfm_dir = ctx.staging / ".sfm"
-    sfm_dir.mkdir()
     with ctx.timed("map"):
-        models = sfm.map_images(opts, database, sfm_dir / "pass1", len(names), device)
+        models, rec, mapper_record = mapper.choose_model(opts, cfg.mapper, database, sfm_dir, len(names), device)
     model_dir = sfm_dir / "largest"
     model_dir.mkdir()
-    rec = sfm.largest(models) if models else None
     if rec is not None:
         rec.write(str(model_dir))
     passes = {name: 1 for name in sfm.registered_names(rec)} if rec is not None else {}
     missing_first = [n for n in names if n not in passes]
     second_plan = None
-    if missing_first and cfg.second_pass:
+    # The second pass maps incrementally; a global model is not handed to it.
+    if missing_first and cfg.second_pass and mapper_record["used"] == "incremental":
         first_pass_s = sum(ctx.timings.get(k, 0.0) for k in ("extract", "match", "map"))
         with ctx.timed("second_pass"):
-            second, second_plan = sfm.second_pass(opts, names, missing_first, feature_dir, database,
-                                           model_dir if rec is not None else None, sfm_dir, device, pairs,
-                                           profile, first_pass_s)
+            second, second_plan = sfm.second_pass(opts, names, missing_first, feature_dir, database, store,
+                                                  left_out, model_dir if rec is not None else None, sfm_dir,
+                                                  device, pairs, profile, first_pass_s)
         if second is not None:
             rec = second
             rec.write(str(model_dir))
@@ -201,15 +210,23 @@ def _run_sfm(cfg: CalibrateConfig, names: list[str], ctx: StageContext) -> dict:
         )
     report = colmap_io.model_statistics(rec, names)
     report["matcher"] = choice
-    report["num_models"] = len(models)
-    report["models"] = {"first_pass": sorted((m.num_reg_images() for m in models.values()), reverse=True)}
+    report["mapper"] = mapper_record
+    report["num_models"] = len(models) or len(mapper_record.get("models", []))
+    report["models"] = {"first_pass": sorted((m.num_reg_images() for m in models.values()), reverse=True)
+                        if models else mapper_record.get("models", [])}
     report["enhance"] = plan_enhance.record()
     report["overlay"] = overlay_record
-    report["sift"] = sfm.sift_record(extraction, profile)
+    report["sift"] = sfm.sift_record(extraction, profile) | {
+        "extracted_max_num_features": int(extraction.sift.max_num_features),
+        "max_num_features": opts.max_features,
+        "first_pass_subset": "coarsest features first" if sfm.covariant(extraction) else "as SIFT caps: whole scale levels, coarsest first",
+        "features_left_for_second_pass": int(sum(left_out.values()))}
     report["guided_matching"] = bool(matching.guided_matching)
     report["registered_in_pass"] = {name: passes[name] for name in names if name in passes}
     if not cfg.second_pass:
         report["second_pass"] = "off (--no-second-pass)"
+    elif mapper_record["used"] != "incremental" and missing_first:
+        report["second_pass"] = "not run: the second pass maps incrementally, and the global mapper's model was kept"
     elif len(missing_first) == 0:
         report["second_pass"] = "not needed: every image registered in the first pass"
     elif second_plan.skipped:

@@ -121,7 +121,7 @@ def test_real_video_with_a_burnt_in_timestamp_stays_one_model(beer_subset, tmp_p
     assert float(np.sqrt(np.mean(errors**2))) < 0.01 and errors.max() < 0.02
 
 
-def test_second_pass_plan_reextracts_what_did_not_register_with_its_best_neighbours():
+def test_second_pass_plan_gives_more_features_to_what_did_not_register_and_its_best_neighbours():
     from pipelines.scene.sfm import NEIGHBOURS_PER_IMAGE, SECOND_PASS_FEATURES, plan_second_pass
 
     names = [f"{i:02d}.jpg" for i in range(12)]
@@ -129,20 +129,19 @@ def test_second_pass_plan_reextracts_what_did_not_register_with_its_best_neighbo
     raw = {(names[i], names[i + 1]): 400 for i in range(9)}
     raw |= {(names[7], names[10]): 60, (names[8], names[10]): 90, (names[9], names[10]): 200,
             (names[10], names[11]): 3, (names[2], names[10]): 1}
-    cap = 2048
-    locations = {n: 2048 for n in names} | {names[8]: 900}  # 08 had fewer features than the cap allows
-    plan = plan_second_pass(names, names[10:], locations, raw, cap, have_model=True, budget_s=30.0)
+    left_out = {n: 3000 for n in names} | {names[8]: 0}  # 08 had fewer features than the cap: none stored unused
+    plan = plan_second_pass(names, names[10:], left_out, raw, have_model=True, budget_s=30.0)
     assert plan.tried == [names[10]]  # 11 cannot be helped: 3 raw matches at most
     # Its registered neighbours by raw matches (02, with one match, is no neighbour), at most five.
     assert plan.neighbours == [names[7], names[8], names[9]] and NEIGHBOURS_PER_IMAGE >= 3
-    assert plan.permissive == [names[8]]  # below the cap: more of the same SIFT would add nothing
+    assert plan.permissive == [names[8]]  # below the cap: the store has no more of the same SIFT
     assert plan.more_features == [names[7], names[9], names[10]]
     assert plan.record()["features"] == SECOND_PASS_FEATURES and plan.skipped is None
     # Nothing reachable at all: the pass is skipped, and the reason says so.
-    lone = plan_second_pass(names, [names[11]], locations, raw, cap, have_model=True, budget_s=30.0)
+    lone = plan_second_pass(names, [names[11]], left_out, raw, have_model=True, budget_s=30.0)
     assert lone.tried == [] and lone.skipped.startswith("skipped: none of the 1 image(s)")
     # No model at all: every image is worth one more try.
-    none = plan_second_pass(names, names, locations, {}, cap, have_model=False, budget_s=30.0)
+    none = plan_second_pass(names, names, left_out, {}, have_model=False, budget_s=30.0)
     assert none.tried == names and none.skipped is None
 
 
@@ -260,6 +259,25 @@ def test_too_few_registered(synthetic_radial, tmp_path):
     work = tmp_path / "work"
     result = invoke("calibrate", images, "-o", work, "--min-registered", "0.9")
     assert_clean_failure(result, "8 of 12 images registered", "--min-registered", work=work)
+
+
+def test_run_stops_when_calibrate_registers_too_few_and_goes_on_with_allow_partial(synthetic_radial, tmp_path):
+    import cv2
+
+    images = _copy_images(synthetic_radial["images"], tmp_path / "images")
+    rng = np.random.default_rng(1)
+    for i in range(4):  # pure noise: these never register, so 8 of 12 (67 %) do
+        cv2.imwrite(str(images / f"noise_{i}.png"), rng.integers(0, 255, (768, 1024, 3), dtype=np.uint8))
+    work = tmp_path / "work"
+    quick = ["--model", "3dgs", "--max-steps", "2", "--downscale", "16", "--path", "none", "--backend", "torch"]
+    result = invoke("run", images, "-o", work, *quick)
+    assert_clean_failure(result, "calibrate registered only 8 of 12 photos (67% < 90%)", "models [8]",
+                         "--allow-partial", str(work / "calibrate" / "report.json"))
+    assert (work / "calibrate" / "manifest.json").exists() and not (work / "seed").exists()
+    result = invoke("run", images, "-o", work, *quick, "--allow-partial")
+    assert result.exit_code == 0, result.output
+    assert json.loads((work / "seed" / "manifest.json").read_text())["status"] == "done"
+    assert (work / "eval" / "3dgs" / "metrics.json").exists()
 
 
 def test_imported_model_missing_files(synthetic_pinhole, tmp_path):

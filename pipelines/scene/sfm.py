@@ -149,6 +149,67 @@ def extract(cfg: SfmOptions, names: list[str], image_dir: Path, database: Path, 
         raise UserError(f"feature extraction failed on {missing} of {len(names)} image(s)", cfg.images)
 
 
+# ---- features decided once ----
+#
+# Each image is read by SIFT once, at the larger of --max-features and SECOND_PASS_FEATURES, into a store
+# (a database of its own); the first pass's database gets the strongest --max-features of each image by
+# scale, and a second pass takes the rest from the store instead of extracting again. The subset is the
+# one SIFT itself keeps at the smaller cap: COLMAP's SIFT keeps whole scale levels, from the coarsest
+# down, until their count first exceeds the cap, and writes them finest level first, each level in raster
+# order. So the smaller extraction is a suffix of the larger one that starts where a level starts, a jump
+# from the bottom of the image back to its top (checked equal, keypoints and descriptors, to separate
+# extractions at 2048 on the 38 pool-turn, 71 beer and 4 underwater-single frames). The covariant detector
+# (affine shape or domain-size pooling: the low-contrast profile) caps inside VLFeat by peak strength,
+# which the stored rows do not keep; its rows run coarsest first, and the first pass reads the first
+# --max-features of them (a subset of what a separate extraction at the cap gives, not the same one).
+
+
+def covariant(extraction) -> bool:
+    """Whether these options run VLFeat's covariant detector (COLMAP's choice: affine shape or DSP)."""
+    return bool(extraction.sift.estimate_affine_shape or extraction.sift.domain_size_pooling)
+
+
+def first_pass_rows(keypoints: np.ndarray, cap: int, height: int, coarse_first: bool) -> slice:
+    """The rows of one image's stored keypoints ([N, 4 or 6], COLMAP's order) that an extraction capped at
+    ``cap`` features would keep (see the note above); ``height`` is the image's height in keypoint pixels."""
+    n = len(keypoints)
+    if n == 0:
+        return slice(0, 0)
+    xy = keypoints[:, :2]
+    # A feature with several orientations is several adjacent rows at one location; the cap counts features.
+    new = np.ones(n, dtype=bool)
+    new[1:] = np.any(xy[1:] != xy[:-1], axis=1)
+    if coarse_first:
+        starts = np.flatnonzero(new)
+        return slice(0, int(starts[cap]) if len(starts) > cap else n)
+    level_starts = np.concatenate([[0], np.flatnonzero(np.diff(xy[:, 1]) < -0.25 * height) + 1, [n]])
+    count = 0
+    for begin, end in zip(level_starts[-2::-1], level_starts[:0:-1]):
+        count += int(new[begin:end].sum())
+        if count > cap:
+            return slice(int(begin), n)
+    return slice(0, n)
+
+
+def write_first_pass(store: Path, database: Path, names: list[str], cap: int, coarse_first: bool) -> dict[str, int]:
+    """Copy each image's first-pass subset from the store into ``database`` (same image ids: both were made
+    by ``insert_in_order``); returns, per image, how many stored rows the first pass left out."""
+    left_out = {}
+    with colmap.open_database(store) as src, colmap.open_database(database) as dst:
+        images = {im.name: im for im in src.read_all_images()}
+        heights = {cam.camera_id: cam.height for cam in src.read_all_cameras()}
+        for name in names:
+            image = images[name]
+            keypoints = np.asarray(src.read_keypoints(image.image_id))
+            rows = first_pass_rows(keypoints, cap, heights[image.camera_id], coarse_first)
+            descriptors = src.read_descriptors(image.image_id)
+            descriptors.data = np.ascontiguousarray(np.asarray(descriptors.data)[rows])
+            dst.write_keypoints(image.image_id, np.ascontiguousarray(keypoints[rows]))
+            dst.write_descriptors(image.image_id, descriptors)
+            left_out[name] = len(keypoints) - (rows.stop - rows.start)
+    return left_out
+
+
 def match_options(cfg: SfmOptions, device, guided: bool):
     import pycolmap
 
@@ -277,13 +338,14 @@ def map_images(cfg: SfmOptions, database: Path, out: Path, n_images: int, device
 
 # ---- the second pass: features by need ----
 #
-# The first pass extracts at most --max-features (2048) per image: enough where the photos have texture at
-# every scale, and it keeps matching cheap. COLMAP drops the finest scales first when it caps, so on a
-# repetitive texture (a tiled pool floor) the features kept are the coarse, look-alike ones, and frames drop
-# out or split off into a second model. The second pass re-extracts the images that did not make the
-# largest model, and the registered images they share most matches with (their neighbours), at COLMAP's
-# 8192 (or with permissive SIFT where the cap was not what limited them), re-matches the first pass's pairs
-# that touch them, and maps again, within a time budget.
+# The first pass matches at most --max-features (2048) per image: enough where the photos have texture at
+# every scale, and it keeps matching cheap. The cap drops the finest scales first, so on a repetitive
+# texture (a tiled pool floor) the features kept are the coarse, look-alike ones, and frames drop out or
+# split off into a second model. The second pass gives the images that did not make the largest model, and
+# the registered images they share most matches with (their neighbours), every feature the store holds
+# for them (COLMAP's 8192; extracted once, with the first pass's), or permissive SIFT where the store has no
+# more than the first pass used; it re-matches the first pass's pairs that touch them, and maps again,
+# within a time budget.
 
 SECOND_PASS_FEATURES = 8192  # COLMAP's default cap
 NEIGHBOURS_PER_IMAGE = 5     # registered images re-extracted with each one that did not register
@@ -297,8 +359,8 @@ class SecondPass:
 
     tried: list[str]          # images that had not made the largest model and were worth trying
     neighbours: list[str]     # registered images re-extracted with them
-    more_features: list[str]  # re-extracted at SECOND_PASS_FEATURES with the first pass's SIFT settings
-    permissive: list[str]     # re-extracted with permissive SIFT (their first extraction was below the cap)
+    more_features: list[str]  # every stored feature (up to SECOND_PASS_FEATURES, the first pass's SIFT)
+    permissive: list[str]     # re-extracted with permissive SIFT (the store held no more than the first pass)
     budget_s: float
     skipped: str | None = None
     budget_hit: bool = False  # a mapper stopped at the budget: then the poses depend on the machine's speed
@@ -306,34 +368,31 @@ class SecondPass:
     joined: int = 0                  # images of smaller models registered into the largest by the join
 
     def record(self) -> dict:
-        return {"tried": len(self.tried), "neighbours_reextracted": len(self.neighbours),
+        return {"tried": len(self.tried), "neighbours": len(self.neighbours),
                 "more_features": len(self.more_features), "permissive_sift": len(self.permissive),
                 "features": SECOND_PASS_FEATURES, "budget_s": round(self.budget_s, 1),
                 "budget_hit": self.budget_hit, "skipped": self.skipped, "models": self.models, "joined": self.joined}
 
 
-def _first_pass_evidence(database: Path, names: list[str]):
-    """Per image: distinct keypoint locations; per pair of names: raw match counts."""
+def _first_pass_evidence(database: Path):
+    """Image ids by name, and raw match counts per pair of names."""
     import pycolmap
 
     with colmap.open_database(database) as db:
         ids = {im.name: im.image_id for im in db.read_all_images()}
         by_id = {v: k for k, v in ids.items()}
-        locations = {}
-        for name in names:
-            keypoints = db.read_keypoints(ids[name])
-            locations[name] = len(np.unique(np.round(keypoints[:, :2], 2), axis=0)) if len(keypoints) else 0
         raw = {}
         pair_ids, matches = db.read_all_matches()
         for pair_id, m in zip(pair_ids, matches):
             a, b = pycolmap.pair_id_to_image_pair(pair_id)
             raw[tuple(sorted((by_id[a], by_id[b])))] = len(m)
-    return ids, locations, raw
+    return ids, raw
 
 
-def plan_second_pass(names: list[str], missing: list[str], locations: dict[str, int], raw: dict, cap: int,
+def plan_second_pass(names: list[str], missing: list[str], left_out: dict[str, int], raw: dict,
                      have_model: bool, budget_s: float) -> SecondPass:
-    """Which images to re-extract and how (pure: from the first pass's counts)."""
+    """Which images get more features and how (pure: from the first pass's counts; ``left_out``: the stored
+    features per image that the first pass did not use)."""
     registered_set = set(names) - set(missing)
     partners: dict[str, list[tuple[int, str]]] = {n: [] for n in names}
     for (a, b), count in raw.items():
@@ -355,21 +414,21 @@ def plan_second_pass(names: list[str], missing: list[str], locations: dict[str, 
         neighbours.update(n for _, n in ranked[:NEIGHBOURS_PER_IMAGE])
     order = {n: i for i, n in enumerate(names)}
     redo = sorted(set(tried) | neighbours, key=order.__getitem__)
-    # A cap below COLMAP's limited an image when it has about as many locations as the cap (orientations
-    # share a location). The others already had all that SIFT finds at those settings: they get a lower
-    # threshold instead.
-    more = [n for n in redo if locations[n] >= 0.95 * cap and cap < SECOND_PASS_FEATURES]
+    # The cap limited an image when the store holds features the first pass left out. The others already
+    # had all that SIFT finds at those settings: they get a lower threshold instead.
+    more = [n for n in redo if left_out[n] > 0]
     permissive = [n for n in redo if n not in more]
     return SecondPass(tried, sorted(neighbours, key=order.__getitem__), more, permissive, budget_s)
 
 
 def second_pass(cfg: SfmOptions, names: list[str], missing: list[str], feature_dir: Path, database: Path,
-                model_dir: Path | None, sfm_dir: Path, device, first_pairs: list[tuple[str, str]], profile: str,
-                first_pass_s: float):
+                store: Path, left_out: dict[str, int], model_dir: Path | None, sfm_dir: Path, device,
+                first_pairs: list[tuple[str, str]], profile: str, first_pass_s: float):
     """Features by need for the images that did not make the largest model, then mapping again.
 
     A fresh database keeps every other image's features and the matches among them (same ids, by the
-    ordering pass). The images chosen by ``plan_second_pass`` get new features; the first pass's pairs
+    ordering pass). The images chosen by ``plan_second_pass`` get all their stored features (``store``,
+    ``left_out``: see ``write_first_pass``) or permissive ones; the first pass's pairs
     that touch them are matched again (guided where the features are few); the mapper starts over,
     and when it still ends with several models the images of the smaller ones are registered into the
     largest with looser thresholds (the join). Returns (the new model, or None if it is no better; the
@@ -381,13 +440,13 @@ def second_pass(cfg: SfmOptions, names: list[str], missing: list[str], feature_d
 
     start = time.perf_counter()
     budget = max(MIN_BUDGET_S, first_pass_s)
-    ids, locations, raw = _first_pass_evidence(database, names)
-    plan = plan_second_pass(names, missing, locations, raw, cfg.max_features, model_dir is not None, budget)
+    ids, raw = _first_pass_evidence(database)
+    plan = plan_second_pass(names, missing, left_out, raw, model_dir is not None, budget)
     if plan.skipped:
         info(f"calibrate: second pass {plan.skipped}")
         return None, plan
     redo = plan.more_features + plan.permissive
-    info(f"calibrate: {len(missing)} image(s) not in the largest model; second pass re-extracts {len(redo)} "
+    info(f"calibrate: {len(missing)} image(s) not in the largest model; second pass gives more features to {len(redo)} "
          f"({len(plan.tried)} of them and {len(plan.neighbours)} registered neighbours), budget {budget:.0f} s")
     second_db = sfm_dir / "database2.db"
     insert_in_order(cfg, names, feature_dir, second_db)
@@ -410,10 +469,9 @@ def second_pass(cfg: SfmOptions, names: list[str], missing: list[str], feature_d
             a, b = pycolmap.pair_id_to_image_pair(pair_id)
             if a in kept_ids and b in kept_ids:
                 new.write_two_view_geometry(a, b, g)
+    if plan.more_features:  # everything the store holds for them: no second extraction
+        write_first_pass(store, second_db, plan.more_features, cap=2**31 - 1, coarse_first=False)
     wide = dataclasses.replace(cfg, max_features=max(cfg.max_features, SECOND_PASS_FEATURES))
-    if plan.more_features:
-        extract(wide, plan.more_features, feature_dir, second_db, sift_options(wide, profile, device), device,
-                "extract features (second pass, more features)")
     if plan.permissive:
         extract(wide, plan.permissive, feature_dir, second_db, sift_options(wide, "permissive", device), device,
                 "extract features (second pass, permissive)")

@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from pipelines.calibrate import MATCHERS, MAX_FEATURES
+from pipelines.scene.mapper import MAPPERS
 from pipelines.scene.enhance import METHODS
 
 from ..options import force_opt, images_arg, output_opt, seed_opt, threads_opt
@@ -21,6 +22,10 @@ from ..options import force_opt, images_arg, output_opt, seed_opt, threads_opt
               help="auto: sequential (a window of 10 plus loop closure by retrieval) when the names form a "
                    "numeric run or neighbouring photos are far more alike than distant ones; exhaustive "
                    "otherwise. The choice and its reason go in report.json.")
+@click.option("--mapper", type=click.Choice(MAPPERS), default="auto", show_default=True,
+              help="auto: the incremental mapper, and where it splits the photos into several models, the "
+                   "global mapper (GLOMAP) with the largest model's camera, kept when it registers more and "
+                   "agrees with it on the photos both have. The choice and its reason go in report.json.")
 @click.option("--enhance", type=click.Choice(METHODS), default="auto",
               show_default=True,
               help="Enhance the photos for feature extraction only (training sees the originals): white "
@@ -29,7 +34,8 @@ from ..options import force_opt, images_arg, output_opt, seed_opt, threads_opt
 @click.option("--max-features", type=int, default=MAX_FEATURES, show_default=True,
               help="SIFT features per image (COLMAP's default is 8192); matching is quadratic in it.")
 @click.option("--second-pass/--no-second-pass", default=True, show_default=True,
-              help="Retry images that did not register with permissive SIFT and matching.")
+              help="Retry images that did not register with every feature SIFT found for them (extracted once, "
+                   "with the first pass's), or permissive SIFT where there were no more.")
 @click.option("--fast", is_flag=True,
               help="Run matching and the mapper on every core: quicker, but two runs no longer give identical poses.")
 @click.option("--camera-model", default="SIMPLE_RADIAL", show_default=True, help="COLMAP camera model for SfM.")
@@ -50,13 +56,13 @@ from ..options import force_opt, images_arg, output_opt, seed_opt, threads_opt
 @seed_opt
 @force_opt
 @threads_opt
-def command(images: Path, work: Path, colmap_model: Path | None, matcher: str, camera_model: str,
+def command(images: Path, work: Path, colmap_model: Path | None, matcher: str, mapper: str, camera_model: str,
             single_camera: bool, max_image_size: int, mask: Path | None, skip_bad: bool,
             min_registered: float, device: str, seed: int, force: bool, num_threads: int | None, enhance: str,
             max_features: int, second_pass: bool, fast: bool, overlay_mask: bool) -> None:
     """Camera poses for the photos in IMAGES, written to WORK/calibrate/.
 
-    Runs pycolmap in-process (SIFT, matching, incremental mapping), keeps the largest model and
+    Runs pycolmap in-process (SIFT, matching, incremental or global mapping), keeps the largest model and
     undistorts it to PINHOLE; or, with --colmap, imports an existing model. Murky or hazy photos are
     enhanced for feature extraction (--enhance), and the same photos and --seed give the same poses.
 
@@ -69,7 +75,7 @@ def command(images: Path, work: Path, colmap_model: Path | None, matcher: str, c
     """
     from pipelines.calibrate import CalibrateConfig, run
 
-    run(CalibrateConfig(images=images, work=work, colmap=colmap_model, matcher=matcher,
+    run(CalibrateConfig(images=images, work=work, colmap=colmap_model, matcher=matcher, mapper=mapper,
                         camera_model=camera_model, single_camera=single_camera,
                         max_image_size=max_image_size, mask=mask, skip_bad=skip_bad,
                         overlay="auto" if overlay_mask else "off",

@@ -11,6 +11,8 @@ import click
 
 from ..options import backend_opt, images_arg, medium_opt, output_opt, seed_opt
 
+PARTIAL_LIMIT = 0.9  # run stops when calibrate registers fewer photos than this, unless --allow-partial
+
 
 def _stage_args(option: str):
     return click.option(f"--{option}-args", f"{option}_args", default="", metavar='"OPTIONS"',
@@ -37,6 +39,9 @@ def _stage_args(option: str):
 @click.option("--frames", type=int, default=None, help="Frames of the video [120].")
 @click.option("--gt", "gt_dir", type=click.Path(path_type=Path), default=None,
               help="Ground truth for eval [gt/ beside IMAGES when there is one].")
+@click.option("--allow-partial", is_flag=True,
+              help=f"Go on when calibrate registers fewer than {PARTIAL_LIMIT:.0%} of the photos (train on those "
+                   "it registered) instead of stopping.")
 @_stage_args("calibrate")
 @_stage_args("seed")
 @_stage_args("train")
@@ -46,7 +51,7 @@ def _stage_args(option: str):
 def command(ctx: click.Context, images: Path, work: Path, colmap_model: Path | None, model: str, medium_kind,
             run_name: str | None, max_steps: int | None, max_minutes: float | None, downscale: int | None,
             backend: str, seed: int, camera_path: str, frames: int | None, gt_dir: Path | None,
-            calibrate_args: str, seed_args: str, train_args: str, render_args: str, eval_args: str) -> None:
+            allow_partial: bool, calibrate_args: str, seed_args: str, train_args: str, render_args: str, eval_args: str) -> None:
     """Photos in IMAGES to an evaluated reconstruction in WORK: calibrate, seed, train, render and eval.
 
     Every stage is skipped when it is already done with the same inputs and options, and an interrupted
@@ -90,7 +95,33 @@ def command(ctx: click.Context, images: Path, work: Path, colmap_model: Path | N
         manifest_path = out / "manifest.json"
         ran = manifest_path.exists() and manifest_path.stat().st_mtime >= t0
         done.append((stage, "ran" if ran else "up to date", time.time() - t0, out))
+        if stage == "calibrate" and not allow_partial:
+            check_registration(out)
     _summary(console, done, work / "eval" / name)
+
+
+
+def check_registration(calibrate_dir: Path) -> None:
+    """A one-line UserError when calibrate kept a model of fewer than PARTIAL_LIMIT of the photos: the count,
+    the models' sizes and the report's reasons."""
+    import json
+
+    from pipelines.common.errors import UserError
+
+    report_path = calibrate_dir / "report.json"
+    report = json.loads(report_path.read_text(encoding="utf-8"))
+    registered, total = report["registered"], report["total"]
+    if total == 0 or registered / total >= PARTIAL_LIMIT:
+        return
+    models = report.get("models", {})
+    parts = [f"models {models['first_pass']}" if models.get("first_pass") else None,
+             f"second pass models {models['second_pass']}" if models.get("second_pass") else None,
+             f"mapper: {report['mapper']['reason']}" if report.get("mapper") else None,
+             f"second pass: {report['second_pass']}" if isinstance(report.get("second_pass"), str) else None]
+    details = "; ".join(p for p in parts if p)
+    raise UserError(f"calibrate registered only {registered} of {total} photos ({registered / total:.0%} < "
+                    f"{PARTIAL_LIMIT:.0%}){': ' + details if details else ''}. Stopping before training on part "
+                    "of the scene; --allow-partial goes on with the photos registered", report_path)
 
 
 def _given(*pairs: tuple[str, object]) -> list[str]:
