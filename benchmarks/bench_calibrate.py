@@ -13,7 +13,11 @@ worse than (registration, models, time):
   against the first pass alone;
 - a synthetic underwater sequence rendered by ``synth`` (41 frames at 1280x720 along a 140-degree path):
   auto (sequential) against exhaustive matching, with the camera-centre error after similarity alignment;
-- a murky synthetic scene (30 views, mean transmission 0.085): registration and the worst camera.
+- a murky synthetic scene (30 views, mean transmission 0.085): registration and the worst camera;
+- pool-turn (../shared/data/pool-turn: 38 frames of a real underwater video from a robot, a 90-degree turn
+  and the drive back, with the robot's true path), all frames and every 2nd: registration, time and the
+  path error in cm (RMS after a similarity alignment of the camera centres onto the path; and with one
+  more fitted term, the camera's fixed offset from the robot's reference point, see ``path_errors``).
 
 Images: 25 consecutive frames of ../shared/data/beer (0053-0070, 0000-0006), resized to 540x960, the same
 subset the tests use. Both tools run with one shared SIMPLE_RADIAL camera, SIFT on the CPU with
@@ -102,8 +106,57 @@ def _centre_errors(work: Path, truth_model: Path) -> dict:
     return {"max_pct": round(100 * float(err.max()), 4), "rms_pct": round(100 * float(np.sqrt((err**2).mean())), 4)}
 
 
+def path_errors(work: Path, images: Path, truth_csv: Path) -> dict:
+    """Camera centres against a robot's path (x, z in cm, one row per frame in name order), in cm.
+
+    ``plain``: RMS after a similarity alignment of the centres onto the path (y = 0). ``lever``: the same
+    with the camera's offset from the robot's reference point as three more unknowns (a constant vector in
+    the camera's frame, fitted with the similarity by alternation). A camera mounted ahead of the point the
+    path follows moves on an arc while the robot turns in place, so even true centres are off the path by
+    up to the offset times the turn's chord: on pool-turn the fitted offset is 23 cm behind and 7 cm below
+    the camera, the same (within 1 cm) from every reconstruction measured.
+    """
+    import csv
+
+    import numpy as np
+
+    sys.path.insert(0, str(REPO))
+    from pipelines.scene import colmap as colmap_io
+
+    names = sorted(p.name for p in images.iterdir())
+    with open(truth_csv, newline="") as f:
+        rows = list(csv.reader(f))[1:]
+    all_names = sorted(p.name for p in (truth_csv.parent / "images").iterdir())
+    path = {n: np.array([float(r[0]), 0.0, float(r[1])]) for n, r in zip(all_names, rows)}
+    rec = colmap_io.read_model(work / "calibrate" / "sparse")
+    posed = {im.name: im for im in rec.images.values() if colmap_io.is_registered(im)}
+    common = [n for n in names if n in posed and n in path]
+    centres = np.array([posed[n].projection_center() for n in common])
+    to_world = np.array([posed[n].cam_from_world().rotation.matrix().T for n in common])
+    target = np.array([path[n] for n in common])
+
+    def residual(offset):
+        points = centres + to_world @ offset
+        s, R, t = colmap_io.umeyama_similarity(points, target)
+        return s, R, t, (s * (R @ points.T)).T + t - target
+
+    s, R, t, plain = residual(np.zeros(3))
+    offset = np.zeros(3)
+    for _ in range(20):  # alternate: the similarity for the offset, the offset (linear) for the similarity
+        s, R, t, _ = residual(offset)
+        A = np.concatenate([s * R @ m for m in to_world])
+        b = (target - (s * (R @ centres.T)).T - t).reshape(-1)
+        offset = np.linalg.lstsq(A, b, rcond=None)[0]
+    s, R, t, lever = residual(offset)
+    rms = lambda e: round(float(np.sqrt((np.linalg.norm(e, axis=1) ** 2).mean())), 2)  # noqa: E731
+    return {"frames": len(common), "plain_rms_cm": rms(plain), "lever_rms_cm": rms(lever),
+            "lever_max_cm": round(float(np.linalg.norm(lever, axis=1).max()), 2),
+            "offset_cm": [round(float(v), 1) for v in s * offset]}
+
+
 FIRST_PASS_ONLY = ("--no-second-pass", "--no-overlay-mask")  # the defaults before issue 22 when all registered
 REEF = BEER.parents[1] / "reef6"
+POOL = BEER.parents[1] / "pool-turn"
 
 
 def _one_model(report: dict) -> bool:
@@ -134,6 +187,7 @@ def _case(images: Path, work: Path, *flags: str) -> dict:
             "joined": report["models"].get("joined", 0), "second_pass": report["second_pass"],
             "overlay": report["overlay"]["reason"], "matcher": report["matcher"]["used"],
             "pairs": report["matcher"]["pairs"], "timings_s": report["timings_s"],
+            "mapper": report.get("mapper", {}).get("used"),
             "reproducible": report["determinism"]["reproducible"]}
 
 
@@ -182,11 +236,25 @@ def sequence_main() -> None:
         result["murky_30"] = _case(murky / "images", tmp / "murky_ours")
         result["murky_30"]["centre_error"] = _centre_errors(tmp / "murky_ours", murky / "sparse" / "0")
 
+        if POOL.is_dir():  # a real robot video under water with its true path: all frames, every 2nd
+            every_2nd = tmp / "pool_every_2nd"
+            every_2nd.mkdir()
+            for path in sorted((POOL / "images").iterdir())[::2]:
+                shutil.copy(path, every_2nd / path.name)
+            for key, folder in (("pool_turn", POOL / "images"), ("pool_turn_every_2nd", every_2nd)):
+                result[key] = _case(folder, tmp / key)
+                result[key]["path_error"] = path_errors(tmp / key, folder, POOL / "gt_xz_cm.csv")
+            result["pool_turn_incremental_only"] = _case(POOL / "images", tmp / "pool_inc", "--mapper", "incremental")
+            result["pool_turn_global"] = _case(POOL / "images", tmp / "pool_glo", "--mapper", "global")
+            result["pool_turn_global"]["path_error"] = path_errors(tmp / "pool_glo", POOL / "images",
+                                                                   POOL / "gt_xz_cm.csv")
+
         beer, first = result["beer"], result["beer_first_pass_only"]
         result["ratio"] = round(beer["s"] / first["s"], 3)  # goal: <= 1 (within run-to-run noise, ~10 %)
         synthetic, exhaustive = result["synthetic_1280x720"], result["synthetic_1280x720_exhaustive"]
         result["goal"] = ("every case all registered in one model; beer no slower than the first pass alone; "
-                          "synthetic <= 120 s and no less accurate than exhaustive; murky worst camera < 2 %")
+                          "synthetic <= 120 s and no less accurate than exhaustive; murky worst camera < 2 %; "
+                          "pool-turn and every 2nd path error <= 5 cm (lever_rms_cm), pool-turn <= 90 s")
         result["meets_goal"] = bool(
             all(_one_model(result[k]) for k in ("beer", "beer_timestamp", "synthetic_1280x720", "murky_30")
                 + (("reef6",) if "reef6" in result else ()))
@@ -195,6 +263,9 @@ def sequence_main() -> None:
             and synthetic["centre_error"]["max_pct"] <= max(exhaustive["centre_error"]["max_pct"] * 1.1,
                                                             exhaustive["centre_error"]["max_pct"] + 0.05)
             and result["murky_30"]["centre_error"]["max_pct"] < 2.0
+            and all(_one_model(result[k]) and result[k]["path_error"]["lever_rms_cm"] <= 5.0
+                    for k in ("pool_turn", "pool_turn_every_2nd") if k in result)
+            and result.get("pool_turn", {"s": 0})["s"] <= 90
         )
         print(json.dumps(result))
 
