@@ -1,4 +1,4 @@
-"""The medium's native CPU kernels (model/medium_native.py, csrc/medium.cpp) against their plain-torch twins in
+"""The medium's native CPU kernels (model/medium_native.py, csrc/: medium.h and one .cpp per stage) against their plain-torch twins in
 `model.medium` and `losses.medium`, forward and backward (issue 24).
 
 The stated tolerance: native float32 against the twin evaluated in float64, forward values to rtol 1e-5 (plus
