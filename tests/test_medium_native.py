@@ -1,5 +1,5 @@
-"""The medium's native CPU kernels (model/medium_native.py, csrc/: medium.h and one .cpp per stage) against their plain-torch twins in
-`model.medium` and `losses.medium`, forward and backward (issue 24).
+"""The medium's native CPU kernels (model/medium_native.py; csrc/: medium.h and one .cpp per stage) against
+their plain-torch twins in `model.medium` and `losses.medium`, forward and backward (issue 24).
 
 The stated tolerance: native float32 against the twin evaluated in float64, forward values to rtol 1e-5 (plus
 1e-6 absolute) and every gradient to 1e-4 of the largest gradient of its channel group (σ, albedo, SGGX
