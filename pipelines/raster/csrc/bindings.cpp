@@ -1,6 +1,8 @@
 // The native rasterizer's Python module (torch.utils.cpp_extension builds it; see native.py).
 
-#include <torch/extension.h>
+// pybind and torch's tensor casters only: torch/extension.h (the whole C++ frontend) took 25 s of a cold build
+// for this file alone, this header 8 s
+#include <torch/csrc/utils/pybind.h>
 
 #include "rasterize.h"
 
