@@ -8,11 +8,13 @@ Writes ``WORK/calibrate/``::
 
 SfM (pycolmap, in-process): optional enhancement of the photos for feature extraction only
 (pipelines.scene.enhance; the undistorted images are always the original pixels), a SIFT mask over
-burnt-in overlays (pipelines.scene.overlay), SIFT with settings for low contrast when the photos are,
-exhaustive or sequential matching with loop closure by retrieval (pipelines.scene.sequence), incremental
-mapping (with the global mapper where the incremental one splits a sequence), a second pass with more features for the images the largest model lacks (pipelines.scene.sfm),
-and undistortion of the largest model. The same photos and seed give the same
-poses to the last bit on the CPU (see the note in pipelines.scene.sfm); report.json records every choice.
+burnt-in overlays (pipelines.scene.overlay), one SIFT extraction (with settings for low contrast when the
+photos are) whose strongest features the first pass matches, exhaustive or sequential matching
+with loop closure by retrieval (pipelines.scene.sequence), incremental mapping (and the global mapper
+where the incremental one splits the photos: pipelines.scene.mapper), a second pass with the rest of the
+features for the images the largest model lacks (pipelines.scene.sfm), and undistortion of the largest
+model. The same photos and seed give the same poses to the last bit on the CPU (see the note in
+pipelines.scene.sfm); report.json records every choice.
 """
 
 from __future__ import annotations
@@ -219,7 +221,8 @@ def _run_sfm(cfg: CalibrateConfig, names: list[str], ctx: StageContext) -> dict:
     report["sift"] = sfm.sift_record(extraction, profile) | {
         "extracted_max_num_features": int(extraction.sift.max_num_features),
         "max_num_features": opts.max_features,
-        "first_pass_subset": "coarsest features first" if sfm.covariant(extraction) else "as SIFT caps: whole scale levels, coarsest first",
+        "first_pass_subset": ("coarsest features first" if sfm.covariant(extraction)
+                              else "as SIFT caps: whole scale levels, coarsest first"),
         "features_left_for_second_pass": int(sum(left_out.values()))}
     report["guided_matching"] = bool(matching.guided_matching)
     report["registered_in_pass"] = {name: passes[name] for name in names if name in passes}

@@ -261,25 +261,6 @@ def test_too_few_registered(synthetic_radial, tmp_path):
     assert_clean_failure(result, "8 of 12 images registered", "--min-registered", work=work)
 
 
-def test_run_stops_when_calibrate_registers_too_few_and_goes_on_with_allow_partial(synthetic_radial, tmp_path):
-    import cv2
-
-    images = _copy_images(synthetic_radial["images"], tmp_path / "images")
-    rng = np.random.default_rng(1)
-    for i in range(4):  # pure noise: these never register, so 8 of 12 (67 %) do
-        cv2.imwrite(str(images / f"noise_{i}.png"), rng.integers(0, 255, (768, 1024, 3), dtype=np.uint8))
-    work = tmp_path / "work"
-    quick = ["--model", "3dgs", "--max-steps", "2", "--downscale", "16", "--path", "none", "--backend", "torch"]
-    result = invoke("run", images, "-o", work, *quick)
-    assert_clean_failure(result, "calibrate registered only 8 of 12 photos (67% < 90%)", "models [8]",
-                         "--allow-partial", str(work / "calibrate" / "report.json"))
-    assert (work / "calibrate" / "manifest.json").exists() and not (work / "seed").exists()
-    result = invoke("run", images, "-o", work, *quick, "--allow-partial")
-    assert result.exit_code == 0, result.output
-    assert json.loads((work / "seed" / "manifest.json").read_text())["status"] == "done"
-    assert (work / "eval" / "3dgs" / "metrics.json").exists()
-
-
 def test_imported_model_missing_files(synthetic_pinhole, tmp_path):
     model = tmp_path / "model"
     shutil.copytree(synthetic_pinhole["bin"], model)

@@ -177,15 +177,13 @@ def test_incremental_mapper_splits_the_turn_and_auto_keeps_it_one_model(turn):
     from pipelines.scene.sfm import largest
 
     root, opts, truth = turn
-    models, best, record = choose_model(opts, "incremental", root / "database.db", root / "inc", len(truth),
-                                            pycolmap.Device.cpu)
-    assert len(models) >= 2 and best.num_reg_images() < len(truth)  # nothing to triangulate through the turn
-    assert record == {"requested": "incremental", "used": "incremental", "reason": "asked for"}
-
     models, best, record = choose_model(opts, "auto", root / "database.db", root / "auto", len(truth),
-                                            pycolmap.Device.cpu)
-    assert len(models) >= 2  # the same incremental split first ...
+                                        pycolmap.Device.cpu)
+    # The incremental mapper first (its models come back): nothing to triangulate through the turn, so the
+    # views after it start a second model ...
+    assert len(models) >= 2 and max(m.num_reg_images() for m in models.values()) < len(truth)
     assert record["used"] == "global" and best.num_reg_images() == len(truth)  # ... then one model
+    assert record["reason"].startswith(f"incremental split {sorted((m.num_reg_images() for m in models.values()), reverse=True)}")
     assert record["global"]["agreement_rms"] <= AGREEMENT and "registered 20 in one model" in record["reason"]
     # The centres are the true ones to a few per cent of the 2.5 m path (measured: 4.8 cm RMS, 9.7 cm at
     # worst; one model of the wrong shape would be off by metres), the focal the incremental model found.

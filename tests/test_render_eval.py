@@ -355,6 +355,51 @@ def test_render_and_eval_errors_name_what_is_wrong(trained, scene, tmp_path):
 # ---------------------------------------------------------------- run
 
 
+def test_run_stops_when_calibrate_registers_too_few_and_goes_on_with_allow_partial(scene, tmp_path):
+    # The scene's 10 posed views and 2 photos its model does not have: 10 of 12 (83 %) registered.
+    import shutil
+
+    from scattercli.main import cli
+
+    images = tmp_path / "images"
+    shutil.copytree(scene / "images", images)
+    first = sorted(images.iterdir())[0]
+    for i in range(2):
+        shutil.copy(first, images / f"zz_extra_{i}{first.suffix}")
+    work = tmp_path / "work"
+    quick = ["--colmap", str(_sparse(scene)), "--model", "3dgs", "--max-steps", "5", "--path", "none",
+             "--backend", BACKEND]
+    stopped = CliRunner().invoke(cli, ["run", str(images), "-o", str(work), *quick])
+    assert_clean_failure(stopped, "calibrate registered only 10 of 12 photos (83% < 90%)", "--allow-partial",
+                         str(work / "calibrate" / "report.json"))
+    assert json.loads((work / "calibrate" / "manifest.json").read_text())["status"] == "done"
+    assert not (work / "seed").exists()  # nothing after calibrate ran
+    went_on = CliRunner().invoke(cli, ["run", str(images), "-o", str(work), *quick, "--allow-partial"])
+    assert went_on.exit_code == 0, went_on.output
+    assert "up to date" in went_on.output  # calibrate was not run again
+    assert json.loads((work / "eval" / "3dgs" / "metrics.json").read_text())["psnr"] > 0
+
+
+def test_the_partial_calibration_error_gives_the_models_and_the_reasons(tmp_path):
+    from pipelines.common.errors import UserError
+    from scattercli.commands.run import check_registration
+
+    report = {"registered": 26, "total": 41, "models": {"first_pass": [26, 17], "second_pass": [26, 15]},
+              "mapper": {"reason": "incremental split [26, 17]; the global mapper registered no more (26)"},
+              "second_pass": "tried 15 image(s) with 18 registered neighbours, registered 0"}
+    (tmp_path / "report.json").write_text(json.dumps(report))
+    with pytest.raises(UserError) as caught:
+        check_registration(tmp_path)
+    message = str(caught.value)
+    assert "\n" not in message and message.startswith(f"{tmp_path / 'report.json'}: calibrate registered only 26 of 41")
+    for part in ("(63% < 90%)", "models [26, 17]", "second pass models [26, 15]", "mapper: incremental split",
+                 "second pass: tried 15 image(s)", "--allow-partial"):
+        assert part in message, part
+    report["registered"] = 37  # 90 %: goes on
+    (tmp_path / "report.json").write_text(json.dumps(report))
+    check_registration(tmp_path)
+
+
 def test_run_chain_end_to_end_then_resumes_after_an_interrupt(scene, tmp_path):
     work = tmp_path / "work"
     args = [*CLI, "run", str(scene / "images"), "-o", str(work), "--colmap", str(_sparse(scene)), "--model", "3dgs",
