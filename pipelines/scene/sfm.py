@@ -348,7 +348,7 @@ def map_images(cfg: SfmOptions, database: Path, out: Path, n_images: int, device
 # within a time budget.
 
 SECOND_PASS_FEATURES = 8192  # COLMAP's default cap
-NEIGHBOURS_PER_IMAGE = 5     # registered images re-extracted with each one that did not register
+NEIGHBOURS_PER_IMAGE = 5     # registered images given more features with each one that did not register
 MIN_RAW_MATCHES = 15         # an image with fewer raw matches than this to every other image cannot be helped
 MIN_BUDGET_S = 30.0          # the second pass gets as long as the first took, but at least this
 
@@ -358,7 +358,7 @@ class SecondPass:
     """What the second pass did, for the report."""
 
     tried: list[str]          # images that had not made the largest model and were worth trying
-    neighbours: list[str]     # registered images re-extracted with them
+    neighbours: list[str]     # registered images given more features with them
     more_features: list[str]  # every stored feature (up to SECOND_PASS_FEATURES, the first pass's SIFT)
     permissive: list[str]     # re-extracted with permissive SIFT (the store held no more than the first pass)
     budget_s: float
