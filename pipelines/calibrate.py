@@ -163,8 +163,8 @@ def _run_sfm(cfg: CalibrateConfig, names: list[str], ctx: StageContext) -> dict:
     extraction = sfm.sift_options(stored, profile, device)
     with ctx.timed("extract"):
         sfm.insert_in_order(opts, names, feature_dir, store)
+        shutil.copy(store, database)  # the same image and camera rows (ids), no features yet
         sfm.extract(stored, names, feature_dir, store, extraction, device, "extract features")
-        sfm.insert_in_order(opts, names, feature_dir, database)
         left_out = sfm.write_first_pass(store, database, names, opts.max_features, sfm.covariant(extraction))
     with ctx.timed("match"):
         matching = sfm.match_options(opts, device, guided=profile != "default")
@@ -214,8 +214,7 @@ def _run_sfm(cfg: CalibrateConfig, names: list[str], ctx: StageContext) -> dict:
     report["matcher"] = choice
     report["mapper"] = mapper_record
     report["num_models"] = len(models) or len(mapper_record.get("models", []))
-    report["models"] = {"first_pass": sorted((m.num_reg_images() for m in models.values()), reverse=True)
-                        if models else mapper_record.get("models", [])}
+    report["models"] = {"first_pass": sfm.model_sizes(models) if models else mapper_record.get("models", [])}
     report["enhance"] = plan_enhance.record()
     report["overlay"] = overlay_record
     report["sift"] = sfm.sift_record(extraction, profile) | {

@@ -21,7 +21,7 @@ import numpy as np
 
 from ..common.console import progress
 from . import colmap
-from .sfm import SfmOptions, largest, map_images
+from .sfm import SfmOptions, largest, map_images, model_sizes
 
 MAPPERS = ("auto", "incremental", "global")
 AGREEMENT = 0.05
@@ -80,7 +80,7 @@ def agreement(rec, reference) -> tuple[float, int]:
     if len(common) < 3:
         return float("inf"), len(common)
     radius = colmap.scene_normalization(np.array([theirs[n] for n in common]))["radius"]
-    err = colmap.centre_alignment_errors({n: mine[n] for n in common}, {n: theirs[n] for n in common}, radius)
+    err = colmap.centre_alignment_errors(mine, theirs, radius)  # it compares the names both have
     return float(np.sqrt(np.mean(err**2))), len(common)
 
 
@@ -91,7 +91,7 @@ def choose_model(cfg: SfmOptions, mapper: str, database: Path, out: Path, n_imag
         models = global_map(cfg, database, out / "global", device)
         best = largest(models) if models else None
         return {}, best, {"requested": "global", "used": "global", "reason": "asked for",
-                          "models": sorted((m.num_reg_images() for m in models.values()), reverse=True)}
+                          "models": model_sizes(models)}
     models = map_images(cfg, database, out / "pass1", n_images, device)
     best = largest(models) if models else None
     record = {"requested": mapper, "used": "incremental"}
@@ -101,10 +101,10 @@ def choose_model(cfg: SfmOptions, mapper: str, database: Path, out: Path, n_imag
         reason = ("one model" if best is not None and best.num_reg_images() == n_images else
                   "no split to mend: the images it lacks are in no model (features by need may help)")
         return models, best, record | {"reason": f"incremental: {reason}"}
-    sizes = sorted((m.num_reg_images() for m in models.values()), reverse=True)
+    sizes = model_sizes(models)
     glob = global_map(cfg, database, out / "global", device, camera_from=best)
     candidate = largest(glob) if glob else None
-    tried = {"models": sorted((m.num_reg_images() for m in glob.values()), reverse=True)}
+    tried = {"models": model_sizes(glob)}
     if candidate is None or candidate.num_reg_images() <= best.num_reg_images():
         return models, best, record | {"global": tried, "reason": (
             f"incremental split {sizes}; the global mapper registered no more "
@@ -118,5 +118,3 @@ def choose_model(cfg: SfmOptions, mapper: str, database: Path, out: Path, n_imag
     return models, candidate, record | {"used": "global", "global": tried, "reason": (
         f"incremental split {sizes}; the global mapper with its camera held registered "
         f"{candidate.num_reg_images()} in one model, {off:.1%} of the radius from the largest on {common} shared images")}
-
-

@@ -84,6 +84,11 @@ def largest(models: dict):
     return max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
 
 
+def model_sizes(models: dict) -> list[int]:
+    """The image counts of a mapper's models, largest first (the report's form)."""
+    return sorted((m.num_reg_images() for m in models.values()), reverse=True)
+
+
 def reader_options(cfg: SfmOptions):
     import pycolmap
 
@@ -500,7 +505,7 @@ def second_pass(cfg: SfmOptions, names: list[str], missing: list[str], feature_d
     models = bounded_map(sfm_dir / "pass2", permissive=bool(loose), label="mapping (second pass)")
     if not models:
         return None, plan
-    plan.models = sorted((m.num_reg_images() for m in models.values()), reverse=True)
+    plan.models = model_sizes(models)
     best = largest(models)
     if best.num_reg_images() < len(names) and remaining() > 5.0:
         # The join: the images the new model lacks, those of the smaller models included, registered into it.
