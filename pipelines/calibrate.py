@@ -5,6 +5,7 @@ Writes ``WORK/calibrate/``::
     images/        undistorted images (PINHOLE)        sparse/   the undistorted model (COLMAP bin)
     database.db    features and matches (SfM only)     report.json   registration statistics
     manifest.json  inputs, config, outputs, timings    overlay_mask.png  the SIFT mask, when one was found
+    metadata.json  the photos' encoding (SPEC §1a), which every later stage reads
 
 SfM (pycolmap, in-process): optional enhancement of the photos for feature extraction only
 (pipelines.scene.enhance; the undistorted images are always the original pixels), a SIFT mask over
@@ -31,9 +32,11 @@ from .common import atomic
 from .common.console import console, info, progress, warn
 from .common.errors import UserError
 from .common.stage import StageContext, run_stage
+from .io.encoding import ENCODINGS
 from .io.images import check_images, list_images
 from .scene import colmap as colmap_io
 from .scene import mapper, sfm
+from .scene.dataset import SCENE_RECORD
 
 MATCHERS = ("auto", "exhaustive", "sequential")
 OVERLAY_MODES = ("auto", "off")
@@ -67,6 +70,22 @@ class CalibrateConfig:
     device: str = "auto"  # auto: pycolmap's CUDA SIFT/matching when pycolmap was built with CUDA
     force: bool = False
     num_threads: int = -1
+    # how the photos' values relate to light (SPEC §1a): srgb | linear | auto (what a synth scene's
+    # metadata.json beside the image folder says, else srgb: nearly every photo is sRGB-encoded)
+    encoding: str = "auto"
+
+
+def resolve_encoding(cfg: CalibrateConfig) -> tuple[str, str]:
+    """(encoding, why) for ``cfg.encoding``: as given, or for ``auto`` what the scene beside the images says."""
+    from .scene.dataset import read_encoding
+
+    if cfg.encoding != "auto":
+        return cfg.encoding, "--encoding"
+    try:
+        return read_encoding(Path(cfg.images).parent)
+    except UserError as exc:
+        warn(f"{exc}; taking the photos as sRGB")
+        return "srgb", "default for photos"
 
 
 def run(cfg: CalibrateConfig) -> Path:
@@ -88,9 +107,12 @@ def run(cfg: CalibrateConfig) -> Path:
             report = _run_sfm(cfg, good, ctx)
         report["skipped_unreadable"] = bad
         report["timings_s"] = dict(ctx.timings)
+        encoding, why = resolve_encoding(cfg)
+        report["encoding"] = {"encoding": encoding, "from": why}
         atomic.write_json(ctx.staging / "report.json", report)
+        atomic.write_json(ctx.staging / SCENE_RECORD, {"encoding": encoding, "encoding_from": why})
         ctx.outputs.update(
-            {"images": "images", "sparse": "sparse", "report": "report.json"}
+            {"images": "images", "sparse": "sparse", "report": "report.json", "metadata": SCENE_RECORD}
             | ({"database": "database.db"} if cfg.colmap is None else {})
             | ({"overlay_mask": "overlay_mask.png"} if report.get("overlay", {}).get("masked") else {})
         )
@@ -103,6 +125,8 @@ def run(cfg: CalibrateConfig) -> Path:
 
 
 def _validate(cfg: CalibrateConfig) -> None:
+    if cfg.encoding not in ("auto", *ENCODINGS):
+        raise UserError(f"unknown encoding {cfg.encoding!r}; choose auto, {', '.join(ENCODINGS)}")
     if cfg.device not in ("auto", "cpu", "cuda"):
         raise UserError(f"unknown device {cfg.device!r}; choose auto, cpu or cuda")
     if cfg.mapper not in mapper.MAPPERS:
@@ -374,6 +398,8 @@ def print_report(report: dict) -> None:
         table.add_row("overlay", report["overlay"]["reason"])
     table.add_row("mean track length", f"{report['mean_track_length']:.2f}")
     table.add_row("mean reprojection error", f"{report['mean_reprojection_error_px']:.3f} px")
+    if "encoding" in report:
+        table.add_row("encoding", f"{report['encoding']['encoding']} ({report['encoding']['from']})")
     for step, seconds in report.get("timings_s", {}).items():
         table.add_row(f"time: {step}", f"{seconds:.2f} s")
     console.print(table)

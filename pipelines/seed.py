@@ -18,9 +18,11 @@ import numpy as np
 from .common.console import console, info
 from .common.errors import UserError
 from .common.stage import StageContext, require_done, run_stage
+from .io import encoding as encodings
 from .io.ply import write_gaussian_ply
 from .model.gaussians import initial_gaussians
 from .scene import colmap as colmap_io
+from .scene.dataset import SCENE_RECORD, read_encoding
 
 
 
@@ -49,7 +51,8 @@ def run(cfg: SeedConfig) -> Path:
         raise UserError(f"--sh-degree must be 0..3, got {cfg.sh_degree}")
 
     def body(ctx: StageContext) -> None:
-        xyz, rgb, centers, radius = load_sfm_points(calib / "sparse", cfg.min_track_length)
+        encoding, _ = read_encoding(calib)
+        xyz, rgb, centers, radius = load_sfm_points(calib / "sparse", cfg.min_track_length, encoding)
         with ctx.timed("clean"):
             cloud, stats = clean_points(xyz, rgb, centers, radius, cfg)
         import open3d as o3d
@@ -68,19 +71,23 @@ def run(cfg: SeedConfig) -> Path:
             f"outliers" + (f", {stats['removed_by_voxel']} merged by voxel down-sampling" if cfg.voxel_size else "")
         )
 
-    out = run_stage(work / "seed", "seed", {"sparse": calib / "sparse"}, cfg, body, force=cfg.force)
+    inputs = {"sparse": calib / "sparse"} | ({"record": calib / SCENE_RECORD} if (calib / SCENE_RECORD).is_file() else {})
+    out = run_stage(work / "seed", "seed", inputs, cfg, body, force=cfg.force)
     info(f"seed: outputs in {out} (points.ply, gaussians_init.ply)")
     return out
 
 
-def load_sfm_points(sparse_dir: Path, min_track_length: int = 2):
-    """(xyz [N,3], rgb [N,3] in [0,1], camera centres [M,3], scene radius) from a COLMAP model."""
+def load_sfm_points(sparse_dir: Path, min_track_length: int = 2, encoding: str = "linear"):
+    """(xyz [N,3], rgb [N,3] in [0,1] linear light under ``encoding``, camera centres [M,3], scene radius) from
+    a COLMAP model."""
     rec = colmap_io.read_model(sparse_dir)
     pts = [p for p in rec.points3D.values() if p.track.length() >= min_track_length]
     if len(pts) < 4:
         raise UserError(f"only {len(pts)} SfM points with track length ≥ {min_track_length}; too few to seed", sparse_dir)
     xyz = np.array([p.xyz for p in pts], dtype=np.float64)
     rgb = np.array([p.color for p in pts], dtype=np.float64) / 255.0
+    if encoding != "linear":
+        rgb = encodings.decode_table(encoding).astype(np.float64)[np.array([p.color for p in pts], np.uint8)]
     centers = np.array(list(colmap_io.camera_centers(rec).values()))
     radius = colmap_io.scene_normalization(centers)["radius"]
     return xyz, rgb, centers, radius

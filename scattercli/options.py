@@ -15,6 +15,12 @@ force_opt = click.option(
 overwrite_opt = click.option(
     "--overwrite", is_flag=True, help="Replace an existing output folder."
 )
+encoding_opt = click.option(
+    "--encoding", type=click.Choice(["auto", "srgb", "linear"]), default="auto", show_default=True,
+    help="How the photos' values relate to light: srgb (nearly every JPEG and PNG; decoded to linear light for "
+         "the medium's law and encoded back in every image written), linear (values already in linear "
+         "light), auto (what a synth scene's metadata.json beside IMAGES says, else srgb). Recorded in "
+         "calibrate/metadata.json and read by every later stage.")
 seed_opt = click.option("--seed", type=int, default=0, show_default=True, help="Random seed (recorded).")
 
 

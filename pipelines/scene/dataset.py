@@ -14,6 +14,7 @@ from typing import Sequence
 import numpy as np
 
 from ..common.errors import UserError
+from ..io import encoding as encodings
 from ..io.images import read_image
 from . import colmap as colmap_io
 
@@ -53,6 +54,9 @@ class Dataset:
     scene_center: np.ndarray = None  # [3]
     scene_radius: float = 1.0
     scale: float = 1.0  # image down-scale factor applied (1 = full size)
+    # how the files' values relate to light (SPEC §1a); ``images`` and the tracks' colours are already
+    # decoded to linear light, and every image written is encoded back with it
+    encoding: str = "linear"
 
     @property
     def names(self) -> list[str]:
@@ -104,15 +108,44 @@ def find_model_dir(root: Path) -> Path:
     raise UserError("no COLMAP model in sparse/ or sparse/0/", root)
 
 
+SCENE_RECORD = "metadata.json"  # a scene folder's record: ``encoding`` (calibrate's, or synth's scene metadata)
+
+
+def read_encoding(root: Path) -> tuple[str, str]:
+    """(encoding, where it was read) of the scene folder ``root`` (SPEC §1a): the ``encoding`` of
+    ``root/metadata.json``; a `synth` scene written before scenes said so is linear (it rendered in linear
+    light and wrote the values as they were); a folder with no record holds photos, which are sRGB."""
+    import json
+
+    path = Path(root) / SCENE_RECORD
+    if not path.is_file():
+        return "srgb", "no metadata.json: photos are taken as sRGB"
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise UserError(f"not valid JSON ({exc})", path) from None
+    value = record.get("encoding") if isinstance(record, dict) else None
+    if value is None:
+        if isinstance(record, dict) and str(record.get("generator", "")).startswith("scatter-recon synth"):
+            return "linear", f"{path}: a synth scene rendered in linear light"
+        return "srgb", f"{path} names no encoding: photos are taken as sRGB"
+    if value not in encodings.ENCODINGS:
+        raise UserError(f"unknown encoding {value!r} (expected one of {', '.join(encodings.ENCODINGS)})", path)
+    return value, str(path)
+
+
 class LazyImages(Sequence):
-    """The views' photos as float32 [H, W, 3] in [0, 1], read and downscaled when first asked for.
+    """The views' photos as float32 [H, W, 3] in [0, 1], read and downscaled when first asked for, and decoded
+    to linear light under ``encoding`` (an 8-bit table lookup; ``linear``: value / 255).
 
     The decoded 8-bit pixels are kept in a least-recently-used cache of at most ``cache_bytes`` (0: none), so
     hundreds of full-resolution views never need to be in memory at once; a photo read again is the same
     array bit for bit. ``stats`` counts reads and cache hits."""
 
-    def __init__(self, paths: list[Path], views: list, downscale: int, cache_bytes: int):
+    def __init__(self, paths: list[Path], views: list, downscale: int, cache_bytes: int, encoding: str = "linear"):
         self.paths, self.views, self.downscale = paths, views, downscale
+        self.encoding = encodings.check(encoding)
+        self.table = encodings.decode_table(encoding)  # float32 [256]: 8-bit value -> linear light
         self.cache_bytes = max(0, int(cache_bytes))
         self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
         self._held = 0
@@ -124,7 +157,9 @@ class LazyImages(Sequence):
     def __getitem__(self, i):
         if isinstance(i, slice):
             return [self[k] for k in range(*i.indices(len(self)))]
-        return self.raw(i).astype(np.float32) / 255.0
+        if self.encoding == "linear":
+            return self.raw(i).astype(np.float32) / 255.0
+        return self.table[self.raw(i)]
 
     def raw(self, i: int) -> np.ndarray:
         """Photo ``i``'s 8-bit pixels [H, W, 3] (the cached array itself: do not write to it)."""
@@ -147,7 +182,9 @@ class LazyImages(Sequence):
     def pixels(self, i: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """Photo ``i``'s colours [P, 3] at integer (row, col), as ``self[i][rows, cols]`` without converting the
         whole photo."""
-        return self.raw(i)[rows, cols].astype(np.float32) / 255.0
+        if self.encoding == "linear":
+            return self.raw(i)[rows, cols].astype(np.float32) / 255.0
+        return self.table[self.raw(i)[rows, cols]]
 
     @property
     def cached_bytes(self) -> int:
@@ -158,7 +195,8 @@ def load_dataset(root: Path, downscale: int = 1, load_images: bool = True,
                  image_cache_mb: float = DEFAULT_IMAGE_CACHE_MB) -> Dataset:
     """Load ``root`` (e.g. ``WORK/calibrate``). ``downscale`` divides image size and intrinsics. Photos are
     read lazily (``LazyImages``, at most ``image_cache_mb`` of decoded pixels kept); each is checked for
-    existence here, and its size against the model when it is first read."""
+    existence here, and its size against the model when it is first read. Photos and track colours come in
+    linear light under the folder's encoding (`read_encoding`)."""
     root = Path(root)
     if downscale < 1:
         raise UserError(f"downscale must be ≥ 1, got {downscale}")
@@ -170,25 +208,28 @@ def load_dataset(root: Path, downscale: int = 1, load_images: bool = True,
     if not views:
         raise UserError("the COLMAP model has no registered images", root)
     index_of_image = {v.image_id: i for i, v in enumerate(views)}
+    encoding, _ = read_encoding(root)
     images: Sequence[np.ndarray] = []
     if load_images:
         paths = [root / "images" / v.name for v in views]
         for path, view in zip(paths, views):
             _check_header(path, view)
-        images = LazyImages(paths, list(views), downscale, int(image_cache_mb * 2**20))
+        images = LazyImages(paths, list(views), downscale, int(image_cache_mb * 2**20), encoding)
     if downscale > 1:
         views = [_scaled(v, downscale) for v in views]
-    tracks = read_tracks(rec, index_of_image, downscale)
+    tracks = read_tracks(rec, index_of_image, downscale, encoding)
     centers = np.array([v.center for v in views])
     norm = colmap_io.scene_normalization(centers)
     return Dataset(root=root, views=views, images=images, tracks=tracks,
-                   scene_center=np.asarray(norm["center"]), scene_radius=float(norm["radius"]), scale=downscale)
+                   scene_center=np.asarray(norm["center"]), scene_radius=float(norm["radius"]), scale=downscale,
+                   encoding=encoding)
 
 
-def read_tracks(rec, index_of_image: dict[int, int], downscale: int = 1) -> list[Track]:
+def read_tracks(rec, index_of_image: dict[int, int], downscale: int = 1, encoding: str = "linear") -> list[Track]:
     """The SfM points of a COLMAP reconstruction as tracks, in the order of their point ids; a track keeps
     the elements whose image is in ``index_of_image`` (image id -> view index), pixels divided by
-    ``downscale``, and a point with none of them is left out."""
+    ``downscale``, and a point with none of them is left out. Colours are decoded to linear light."""
+    table = encodings.decode_table(encoding).astype(np.float64)
     tracks = []
     for point_id in sorted(rec.points3D):
         point = rec.points3D[point_id]
@@ -198,7 +239,9 @@ def read_tracks(rec, index_of_image: dict[int, int], downscale: int = 1) -> list
                 idx.append(index_of_image[el.image_id])
                 pix.append(np.asarray(rec.images[el.image_id].points2D[el.point2D_idx].xy, np.float64) / downscale)
         if idx:
-            tracks.append(Track(np.asarray(point.xyz, np.float64), np.asarray(point.color, np.float64) / 255.0,
+            colour = (np.asarray(point.color, np.float64) / 255.0 if encoding == "linear"
+                      else table[np.asarray(point.color, np.uint8)])
+            tracks.append(Track(np.asarray(point.xyz, np.float64), colour,
                                 np.asarray(idx, np.int64), np.asarray(pix, np.float64), int(point_id)))
     return tracks
 

@@ -22,7 +22,8 @@ class DeviceImages:
     """The dataset's photos as float32 tensors on the training device, read when a step needs them (the
     dataset's LazyImages decides what stays in memory on the host). On CUDA the 8-bit pixels of the photos used
     so far also stay on the GPU, least recently used first out, within ``cache_bytes``: a step then uploads
-    nothing, and the conversion to float happens there (the same numbers: one correctly rounded division)."""
+    nothing, and the conversion to float happens there (the same numbers: one correctly rounded division, or the same decode
+table's lookup for sRGB photos)."""
 
     def __init__(self, images, device: torch.device, cache_bytes: int = 0, keep_on_device: bool | None = None):
         self.images, self.device = images, device
@@ -30,9 +31,15 @@ class DeviceImages:
         self.cache_bytes = int(cache_bytes) if keep else 0
         self._held = 0
         self._on_device: dict[int, torch.Tensor] = {}  # insertion order = least recently used first
+        self._table: torch.Tensor | None = None  # the images' 8-bit decode table on the device
 
     def __len__(self) -> int:
         return len(self.images)
+
+    @property
+    def encoding(self) -> str:
+        """The photos' encoding (SPEC §1a); the tensors handed out are already decoded to linear light."""
+        return getattr(self.images, "encoding", "linear")
 
     def __getitem__(self, i: int) -> torch.Tensor:
         if not self.cache_bytes:
@@ -47,6 +54,10 @@ class DeviceImages:
             self._on_device[i] = pixels
         else:
             self._held -= pixels.nbytes
+        if self.encoding != "linear":  # decoded to linear light by the same table
+            if self._table is None:
+                self._table = torch.from_numpy(self.images.table).to(self.device)
+            return self._table[pixels.long()]
         return pixels.float() / 255.0
 
     def pixels(self, i: int, xy: torch.Tensor) -> torch.Tensor:

@@ -74,6 +74,7 @@ def splat_workspace(work: Path, *, n_views: int = 16, width: int = 64, height: i
     (calib / "sparse" / "images.txt").write_text("\n".join(lines) + "\n")
     (calib / "sparse" / "points3D.txt").write_text("")
     write_json(calib / "manifest.json", {"stage": "calibrate", "status": "done", "generator": GENERATOR})
+    write_json(calib / "metadata.json", {"encoding": "linear", "encoding_from": GENERATOR})  # rendered values as they are
 
     from ..io.ply import write_gaussian_ply
 

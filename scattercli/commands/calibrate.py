@@ -10,7 +10,7 @@ from pipelines.calibrate import MATCHERS, MAX_FEATURES
 from pipelines.scene.mapper import MAPPERS
 from pipelines.scene.enhance import METHODS
 
-from ..options import force_opt, images_arg, output_opt, seed_opt, threads_opt
+from ..options import encoding_opt, force_opt, images_arg, output_opt, seed_opt, threads_opt
 
 
 @click.command("calibrate")
@@ -53,13 +53,14 @@ from ..options import force_opt, images_arg, output_opt, seed_opt, threads_opt
               help="Fail unless at least this fraction of the images registers.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
               help="SIFT and matching on the CPU or CUDA; auto uses CUDA where pycolmap was built with it.")
+@encoding_opt
 @seed_opt
 @force_opt
 @threads_opt
 def command(images: Path, work: Path, colmap_model: Path | None, matcher: str, mapper: str, camera_model: str,
             single_camera: bool, max_image_size: int, mask: Path | None, skip_bad: bool,
             min_registered: float, device: str, seed: int, force: bool, num_threads: int | None, enhance: str,
-            max_features: int, second_pass: bool, fast: bool, overlay_mask: bool) -> None:
+            max_features: int, second_pass: bool, fast: bool, overlay_mask: bool, encoding: str) -> None:
     """Camera poses for the photos in IMAGES, written to WORK/calibrate/.
 
     Runs pycolmap in-process (SIFT, matching, incremental or global mapping), keeps the largest model and
@@ -81,4 +82,4 @@ def command(images: Path, work: Path, colmap_model: Path | None, matcher: str, m
                         overlay="auto" if overlay_mask else "off",
                         min_registered=min_registered, seed=seed, device=device, force=force,
                         enhance=enhance, max_features=max_features, second_pass=second_pass, fast=fast,
-                        num_threads=-1 if num_threads is None else num_threads))
+                        num_threads=-1 if num_threads is None else num_threads, encoding=encoding))

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import click
 
-from ..options import backend_opt, images_arg, medium_opt, output_opt, seed_opt
+from ..options import backend_opt, encoding_opt, images_arg, medium_opt, output_opt, seed_opt
 
 PARTIAL_LIMIT = 0.9  # run stops when calibrate registers fewer photos than this, unless --allow-partial
 
@@ -39,6 +39,7 @@ def _stage_args(option: str):
 @click.option("--frames", type=int, default=None, help="Frames of the video [120].")
 @click.option("--gt", "gt_dir", type=click.Path(path_type=Path), default=None,
               help="Ground truth for eval [gt/ beside IMAGES when there is one].")
+@encoding_opt
 @click.option("--allow-partial", is_flag=True,
               help=f"Go on when calibrate registers fewer than {PARTIAL_LIMIT:.0%} of the photos (train on those "
                    "it registered) instead of stopping.")
@@ -51,7 +52,7 @@ def _stage_args(option: str):
 def command(ctx: click.Context, images: Path, work: Path, colmap_model: Path | None, model: str, medium_kind,
             run_name: str | None, max_steps: int | None, max_minutes: float | None, downscale: int | None,
             backend: str, seed: int, camera_path: str, frames: int | None, gt_dir: Path | None,
-            allow_partial: bool, calibrate_args: str, seed_args: str, train_args: str, render_args: str, eval_args: str) -> None:
+            encoding: str, allow_partial: bool, calibrate_args: str, seed_args: str, train_args: str, render_args: str, eval_args: str) -> None:
     """Photos in IMAGES to an evaluated reconstruction in WORK: calibrate, seed, train, render and eval.
 
     Every stage is skipped when it is already done with the same inputs and options, and an interrupted
@@ -70,7 +71,7 @@ def command(ctx: click.Context, images: Path, work: Path, colmap_model: Path | N
 
     name = run_name or model
     calibrate = [str(images), "-o", str(work), *_given(("--colmap", colmap_model)), "--seed", str(seed),
-                 *shlex.split(calibrate_args)]
+                 "--encoding", encoding, *shlex.split(calibrate_args)]
     seed_cmd = [str(work), *shlex.split(seed_args)]
     train = [str(work), "--model", model, "--run", name, "--seed", str(seed), "--backend", backend,
              *_given(("--medium", medium_kind), ("--max-steps", max_steps), ("--max-minutes", max_minutes),
