@@ -59,6 +59,9 @@ def default_budget(backend: str = "auto") -> Budget:
     return BUDGETS["cuda" if training_device(backend).type == "cuda" else "cpu"]
 
 
+PHOTO_SPACES = ("encoded", "linear")
+
+
 @dataclass
 class TrainConfig:
     work: Path
@@ -77,6 +80,10 @@ class TrainConfig:
     densify: DensifyConfig | None = None  # None: the 3DGS defaults scaled to max_steps
     learning_rates: GaussianLearningRates = field(default_factory=GaussianLearningRates)
     background: tuple[float, float, float] = (0.5, 0.5, 0.5)  # initial value when learned
+    # Where the photometric loss compares render and photo (SPEC §1a): "encoded" (both through the photos'
+    # transfer curve, as the files store them; dark surfaces weigh as much as bright ones) or "linear"
+    # (linear light, where the render is made). The same for scenes stored in linear light.
+    photo_space: str = "encoded"
     learn_background: bool = True
     # The model's own options: an instance of its spec's options dataclass (None: the spec's defaults for
     # the training device; always None for a model without options).
@@ -145,6 +152,8 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
         raise UserError(f"SH degree must be 0..3, got {cfg.max_sh_degree}")
     if cfg.backend not in BACKENDS:
         raise UserError(f"unknown backend {cfg.backend!r}")
+    if cfg.photo_space not in PHOTO_SPACES:
+        raise UserError(f"unknown --photo-space {cfg.photo_space!r}; choose {' or '.join(PHOTO_SPACES)}")
     run_name = cfg.run_name or cfg.model
     if not run_name.replace("-", "").replace("_", "").replace(".", "").isalnum() or run_name.startswith("."):
         raise UserError(f"--run-name must be a plain folder name (letters, digits, - _ .), got {run_name!r}")

@@ -47,7 +47,7 @@ from .config import TrainConfig, comparable_config, model_spec, resolve, sh_degr
 from .progress import Clock, size_text, stats_text
 from .runs import CKPT_DIR, METRICS, POINT_CLOUD, truncate_metrics
 from .session import Session, SigintFlag, new_session, parameters, restore
-from .validation import early_stop_update, evaluate, validation_loss, validation_views
+from .validation import early_stop_update, evaluate, loss_space, validation_loss, validation_views
 
 
 class TrainingInterrupted(UserError):
@@ -367,10 +367,11 @@ def train_step(cfg: TrainConfig, s: Session, step: int, images, cameras,
 def _ray_step(cfg: TrainConfig, s: Session, step: int, images: DeviceImages) -> tuple[float, float, dict]:
     """A batch of rays across the training views; the loss is NeRF's squared error (SSIM needs whole images)."""
     view_ids, pixels = s.sampler.next()
+    space = loss_space(cfg.photo_space, images.encoding)
     target = images.at(view_ids, pixels)
     render = s.model.train_rays(view_ids, pixels)
-    loss = mse(render.rgb, target)
-    terms = {name: (1.0, mse(pred, target)) for name, pred in render.aux.items()}
+    loss = mse(space(render.rgb), space(target))
+    terms = {name: (1.0, mse(space(pred), space(target))) for name, pred in render.aux.items()}
     extra: dict[str, float] = {}
     loss = _with_terms(cfg, step, loss, terms, extra)
     loss_value = float(loss.detach())
@@ -379,7 +380,7 @@ def _ray_step(cfg: TrainConfig, s: Session, step: int, images: DeviceImages) -> 
     loss.backward()
     s.optimizer.step()
     s.optimizer.zero_grad(set_to_none=True)
-    return loss_value, psnr(render.rgb.detach().clamp(0, 1), target), extra
+    return loss_value, psnr(space(render.rgb.detach().clamp(0, 1)), space(target)), extra
 
 
 def _view_step(cfg: TrainConfig, s: Session, step: int, images, cameras, world: World
@@ -396,6 +397,7 @@ def _view_step(cfg: TrainConfig, s: Session, step: int, images, cameras, world: 
     if total > 1:
         before = [b.clone() for b in s.model.shared_buffers()] if world.distributed else []
         s.model.begin_batch(total)
+    space = loss_space(cfg.photo_space, images.encoding)
     loss_sum = psnr_sum = 0.0
     failed = 0
     sums: dict[str, float] = {}
@@ -409,7 +411,7 @@ def _view_step(cfg: TrainConfig, s: Session, step: int, images, cameras, world: 
         if s.strategy is not None:
             s.strategy.step_pre_backward(render.means2d)
         photo = s.model.photo(render, index)  # the render through the view's appearance, if it has one
-        loss, _, _ = photometric_loss(photo, target)
+        loss, _, _ = photometric_loss(space(photo), space(target))
         extra = {}
         if render.transmission is not None:
             extra["mean_transmission"] = float(render.transmission.detach().mean())
@@ -425,7 +427,7 @@ def _view_step(cfg: TrainConfig, s: Session, step: int, images, cameras, world: 
         if stats:
             view_stats.append(s.strategy.view_statistics(render.means2d, render.radii, camera.width, camera.height,
                                                          grad_scale=float(total)))
-        psnr_sum += psnr(photo.detach().clamp(0, 1), target)
+        psnr_sum += psnr(space(photo.detach().clamp(0, 1)), space(target))
     if total > 1:
         s.model.end_batch()
         if before:

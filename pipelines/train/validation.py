@@ -3,11 +3,14 @@ views, and early stopping on it."""
 
 from __future__ import annotations
 
-from typing import Any
+import functools
+from typing import Any, Callable
 
 import numpy as np
 import torch
+from torch import Tensor
 
+from ..io import encoding as encodings
 from ..losses import photometric_loss, ssim
 from ..metrics import psnr
 from .config import TrainConfig, sh_degree_at
@@ -20,12 +23,27 @@ def evaluate(model, cameras, images, indices: list[int], cfg: TrainConfig, step:
         return {"test_psnr": None, "test_ssim": None}
     degree = sh_degree_at(step, cfg.sh_degree_interval, cfg.max_sh_degree)
     psnrs, ssims = [], []
+    encoded = loss_space("encoded", getattr(images, "encoding", "linear"))  # metrics on the encoded images
     for i in indices:
-        rgb = model.render(cameras[i], sh_degree=degree, backend=cfg.backend).rgb.clamp(0, 1)
-        psnrs.append(psnr(rgb, images[i]))
+        rgb = encoded(model.render(cameras[i], sh_degree=degree, backend=cfg.backend).rgb.clamp(0, 1))
+        photo = encoded(images[i])
+        psnrs.append(psnr(rgb, photo))
         if min(rgb.shape[:2]) >= 11:  # SSIM needs a whole 11×11 window
-            ssims.append(float(ssim(rgb, images[i])))
+            ssims.append(float(ssim(rgb, photo)))
     return {"test_psnr": float(np.mean(psnrs)), "test_ssim": float(np.mean(ssims)) if ssims else None}
+
+
+def loss_space(photo_space: str, encoding: str) -> Callable[[Tensor], Tensor]:
+    """The map render and photo both go through before the photometric loss (``--photo-space``, SPEC §1a):
+    the photos' transfer curve for ``encoded`` (the identity for photos stored in linear light), else the
+    identity (linear light). ``loss_space("encoded", ...)`` is also how every metric sees an image."""
+    if photo_space == "encoded" and encoding != "linear":
+        return functools.partial(encodings.encode, encoding=encoding)
+    return _identity
+
+
+def _identity(x: Tensor) -> Tensor:
+    return x
 
 
 def validation_views(train_idx: list[int], count: int) -> list[int]:
@@ -41,8 +59,9 @@ def validation_views(train_idx: list[int], count: int) -> list[int]:
 def validation_loss(model, cameras, images, indices: list[int], cfg: TrainConfig, step: int) -> float:
     """Mean photometric loss (the training loss without the model's extra terms) over ``indices``."""
     degree = sh_degree_at(step, cfg.sh_degree_interval, cfg.max_sh_degree)
-    losses = [float(photometric_loss(model.render(cameras[i], sh_degree=degree, backend=cfg.backend).rgb,
-                                     images[i])[0]) for i in indices]
+    space = loss_space(cfg.photo_space, getattr(images, "encoding", "linear"))
+    losses = [float(photometric_loss(space(model.render(cameras[i], sh_degree=degree, backend=cfg.backend).rgb),
+                                     space(images[i]))[0]) for i in indices]
     return float(np.mean(losses))
 
 

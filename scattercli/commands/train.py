@@ -150,6 +150,9 @@ def _given_model_options(model: str, params: dict[str, Any]) -> dict[str, Any]:
               help="Stop growing at this many Gaussians (0: no cap) [none on CUDA, 50000 on the CPU].")
 @click.option("--learn-background/--fixed-background", default=True, show_default=True,
               help="Learn the background colour (starts at grey) or keep it at grey (3dgs, nerf).")
+@click.option("--photo-space", type=click.Choice(["encoded", "linear"]), default="encoded", show_default=True,
+              help="Where the photometric loss compares render and photo: encoded (through the photos' sRGB "
+                   "curve, as the files hold them) or linear light. The same for scenes stored in linear light.")
 @click.option("--patience", type=int, default=None,
               help="Early stopping: validation checks without improvement before stopping, counted after "
                    "density control; 0 turns it off [5 for runs of 5000+ steps, else 0].")
@@ -230,7 +233,7 @@ def _launch(devices: int, cfg) -> None:
 
 # TrainConfig fields that train's options of the same name set as they are
 _PLAIN = ("work", "model", "run_name", "max_minutes", "seed", "backend", "downscale", "checkpoint_every",
-          "eval_every", "log_every", "sh_degree_interval", "learn_background", "patience", "val_views", "val_every",
+          "eval_every", "log_every", "sh_degree_interval", "learn_background", "photo_space", "patience", "val_views", "val_every",
           "batch_size", "dist_timeout", "image_cache_mb", "resume", "num_threads", "force")
 _DENSIFY = ("refine_start", "refine_stop", "refine_every", "reset_every", "grad_threshold", "prune_opacity")
 
