@@ -8,7 +8,9 @@ Writes ``OUT/``::
     airlight.json                {image name: [r, g, b]} in [0, 1] (water: the veiling light)
     manifest.json                inputs, config, outputs, timings, per-image statistics
 
-Pixels are read as stored (8-bit / 255) and treated as linear radiance, as the synthetic scenes are.
+Pixels are decoded to linear light (SPEC §1a: ``--encoding``, auto = what a synth scene's metadata.json beside
+the folder says, else sRGB), the haze-lines model is solved there, and the restored image is encoded back
+the same way. The airlight is in linear light.
 """
 
 from __future__ import annotations
@@ -23,7 +25,9 @@ from .common.console import info, progress, warn
 from .common.errors import UserError
 from .common.media import MEDIA
 from .common.stage import StageContext, run_stage
+from .io.encoding import ENCODINGS, decode_table, encode
 from .io.images import IMAGE_SUFFIXES, check_images, list_images, read_image
+from .scene.dataset import read_encoding
 
 
 
@@ -35,6 +39,7 @@ class DehazeConfig:
     t_min: float = 0.1
     skip_bad: bool = False
     force: bool = False
+    encoding: str = "auto"  # srgb | linear | auto (a synth scene's metadata.json beside the folder, else srgb)
 
 
 def run(cfg: DehazeConfig) -> Path:
@@ -43,7 +48,10 @@ def run(cfg: DehazeConfig) -> Path:
         raise UserError(f"unknown medium {cfg.medium!r}; choose fog or water")
     if not 0.0 < cfg.t_min < 1.0:
         raise UserError(f"--t-min must be in (0, 1), got {cfg.t_min}")
+    if cfg.encoding not in ("auto", *ENCODINGS):
+        raise UserError(f"unknown encoding {cfg.encoding!r}; choose auto, {', '.join(ENCODINGS)}")
     folder, names = _inputs(Path(cfg.images))
+    encoding = cfg.encoding if cfg.encoding != "auto" else read_encoding(folder.parent)[0]
     stems: dict[str, str] = {}
     for name in names:
         other = stems.setdefault(Path(name).stem, name)
@@ -65,10 +73,10 @@ def run(cfg: DehazeConfig) -> Path:
         with ctx.timed("dehaze"), progress() as bar:
             task = bar.add_task(f"dehaze ({cfg.medium})", total=len(good))
             for name in good:
-                image = read_image(folder / name).astype(np.float32) / 255.0
+                image = decode_table(encoding)[read_image(folder / name)]  # linear light
                 result = dehaze_image(image, medium=cfg.medium, t_min=cfg.t_min)
                 stem = Path(name).stem
-                _write_png(ctx.staging / "restored" / f"{stem}.png", result.restored)
+                _write_png(ctx.staging / "restored" / f"{stem}.png", encode(result.restored, encoding))
                 np.save(ctx.staging / "transmission" / f"{stem}.npy", result.transmission.astype(np.float32))
                 _write_png(ctx.staging / "transmission" / f"{stem}.png", result.transmission)
                 airlight[name] = [round(float(v), 6) for v in result.airlight]
@@ -76,7 +84,8 @@ def run(cfg: DehazeConfig) -> Path:
                 bar.update(task, advance=1, stats=f"{name}: A = {_rgb(result.airlight)}")
         atomic.write_json(ctx.staging / "airlight.json", airlight)
         ctx.outputs.update({"restored": "restored", "transmission": "transmission", "airlight": "airlight.json"})
-        ctx.extra.update({"images": len(good), "skipped_unreadable": bad, "per_image": per_image})
+        ctx.extra.update({"images": len(good), "skipped_unreadable": bad, "per_image": per_image,
+                          "encoding": encoding})
 
     out = run_stage(Path(cfg.out), "dehaze", {"images": Path(cfg.images)}, cfg, body, force=cfg.force)
     info(f"dehaze: outputs in {out} (restored/, transmission/, airlight.json)")

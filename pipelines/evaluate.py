@@ -48,6 +48,7 @@ import torch
 from .common.console import info, warn
 from .common.errors import UserError
 from .common.stage import StageContext, run_stage
+from .io.encoding import decode, encode
 from .common.workspace import default_gt_dir
 
 PSNR_CAP = 100.0  # dB: the PSNR of an MSE of 1e-10 and below
@@ -134,17 +135,20 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
         whole = i in test or by_pixel is None
         if whole:
             render = model.render(camera, sh_degree=sh_degree, backend=backend, components=True)
-            rgb, clean = render.rgb.clamp(0, 1).float().cpu(), render.clean.clamp(0, 1).float().cpu()
+            # scored as the files store them (SPEC §1a): renders in linear light, encoded as the photos were
+            rgb = encode(render.rgb.clamp(0, 1).float().cpu(), dataset.encoding)
+            clean = encode(render.clean.clamp(0, 1).float().cpu(), dataset.encoding)
             depth = render.depth[..., 0].float().cpu()
         if i in test:
-            photo = torch.from_numpy(np.ascontiguousarray(dataset.images[i])).float()
+            photo_linear = torch.from_numpy(np.ascontiguousarray(dataset.images[i])).float()
+            photo = encode(photo_linear, dataset.encoding)
             row = {"name": view.name, "psnr": psnr_capped(rgb, photo),
                    "psnr_affine": min(psnr_affine(rgb, photo), PSNR_CAP),
                    "ssim": float(ssim(rgb, photo)) if min(rgb.shape[:2]) >= 11 else None}
             if lpips is not None and min(rgb.shape[:2]) >= LPIPS_MIN_SIDE:
                 row["lpips"] = float(lpips(rgb, photo))
             if gt_dir is not None:
-                row.update(_gt_view(clean, depth.numpy(), gt_dir, view.name, photo.numpy()))
+                row.update(_gt_view(clean, depth.numpy(), gt_dir, view.name, photo_linear.numpy(), dataset.encoding))
                 veil = row.pop("_veil", None)
                 if veil is not None:
                     veils.append(veil)
@@ -167,7 +171,7 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
                 z, clean_px = depth.double()[row_px, col], clean.double()[row_px, col]
             else:
                 clean_px, z = by_pixel(camera, torch.stack([col, row_px], dim=-1).to(device))
-                clean_px, z = clean_px.clamp(0, 1).double().cpu(), z.double().cpu()
+                clean_px, z = encode(clean_px.clamp(0, 1).double().cpu(), dataset.encoding), z.double().cpu()
             rows = torch.tensor([a for a, _ in slots])
             cols = torch.tensor([k for _, k in slots])
             clean_at[rows, cols] = clean_px
@@ -208,9 +212,10 @@ def score_run(model, dataset, *, sh_degree: int, backend: str = "auto", test_ind
 
 
 def _gt_view(clean: torch.Tensor, depth: np.ndarray, gt_dir: Path, name: str,
-             photo: np.ndarray | None = None) -> dict[str, Any]:
+             photo: np.ndarray | None = None, encoding: str = "linear") -> dict[str, Any]:
     """One test view's clean render and depth against its ground truth; with the scene's t and S, also the
-    oracle: the photo inverted with the true medium, on the same surfaces."""
+    oracle: the photo inverted with the true medium, on the same surfaces. ``clean`` and the true clean image
+    are compared as stored (encoded with ``encoding``); ``photo`` and t, S are in linear light."""
     from .losses import ssim
     from .metrics.groundtruth import depth_absrel, oracle_clean, read_gt_array, read_gt_clean, read_gt_depth
 
@@ -232,10 +237,10 @@ def _gt_view(clean: torch.Tensor, depth: np.ndarray, gt_dir: Path, name: str,
                     out["gt_clean_psnr_seen"] = psnr_capped(clean[seen], truth_t[seen])
             inscatter = gt_at_size(read_gt_array(gt_dir, "inscatter", name), height, width, gt_dir, name)
             if photo is not None and trans is not None and inscatter is not None:
-                oracle = torch.from_numpy(oracle_clean(photo, trans, inscatter)).float()
+                oracle = torch.from_numpy(encode(oracle_clean(photo, trans, inscatter), encoding)).float()
                 out["gt_oracle_psnr_surfaces"] = psnr_capped(oracle[surfaces], truth_t[surfaces])
             if trans is not None and (inscatter is not None or photo is not None):  # for the effective airlight
-                out["_veil"] = (inscatter if inscatter is not None else photo - truth * trans, trans)
+                out["_veil"] = (inscatter if inscatter is not None else photo - decode(truth, encoding) * trans, trans)
     if true_depth is not None:
         absrel, fraction = depth_absrel(depth, true_depth, depth > 0)
         out["gt_depth_absrel"], out["gt_depth_fraction"] = absrel, fraction

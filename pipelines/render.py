@@ -5,6 +5,7 @@ Writes ``WORK/render/<run>/``::
     <split>/rgb/<name>.png           what the camera sees (with the medium)
     <split>/clean/<name>.png         Ĵ, the medium removed
     <split>/medium/<name>.png        Î_vol, the light the medium adds (black for a model without one)
+                                     (rgb, clean, medium: rendered in linear light, encoded as the photos are)
     <split>/depth/<name>.npy         float32 z-depth (expected depth of what the ray hits), 0 where nothing is
     <split>/depth/<name>.png         the same as uint16, depth × ``depth_png_scale`` (in the manifest)
     <split>/depth_color/<name>.png   colour-mapped depth (one range for the whole split, in the manifest)
@@ -12,7 +13,8 @@ Writes ``WORK/render/<run>/``::
     <split>/alpha/<name>.png         accumulated opacity of the Gaussians
     video.mp4                        rgb | clean side by side along ``--path`` (orbit or interp)
     point_cloud.ply                  the Gaussians, standard 3DGS layout (models with Gaussians); with a
-                                     medium, its colours are the clean scene's (what SuperSplat shows)
+                                     medium, its colours are the clean scene's (what SuperSplat shows);
+                                     colours encoded as the photos were (SPEC §1a), as viewers expect
     cameras.json                     the cameras in the 3DGS reference layout (models with Gaussians)
     clean_scene.json                 with a medium: how to show point_cloud.ply clean elsewhere (background)
     medium.npz                       the medium on a regular grid over its box, and its lights
@@ -87,7 +89,8 @@ def run(cfg: RenderConfig) -> Path:
 
 def _render_all(cfg: RenderConfig, run_dir: Path, device: torch.device, ctx: StageContext) -> None:
     from .io import maps
-    from .io.ply import write_gaussian_ply
+    from .io.encoding import encode
+    from .io.ply import encoded_colours, write_gaussian_ply
     from .train.config import sh_degree_at
     from .train.runs import load_run
 
@@ -106,8 +109,9 @@ def _render_all(cfg: RenderConfig, run_dir: Path, device: torch.device, ctx: Sta
             out = _render_view(model, view, degree, cfg.backend, device)
             render_s += time.perf_counter() - t0
             stem = Path(view.name).stem
-            for kind in ("rgb", "clean", "medium", "alpha"):
-                maps.write_png(split_dir / kind / f"{stem}.png", out[kind])
+            for kind in ("rgb", "clean", "medium"):  # in linear light: encoded as the photos were (SPEC §1a)
+                maps.write_png(split_dir / kind / f"{stem}.png", encode(out[kind], dataset.encoding))
+            maps.write_png(split_dir / "alpha" / f"{stem}.png", out["alpha"])
             for kind in ("depth", "transmission"):
                 maps.write_npy(split_dir / kind / f"{stem}.npy", out[kind])
             clipped.append(maps.write_depth_png16(split_dir / "depth" / f"{stem}.png", out["depth"], scale)
@@ -120,6 +124,7 @@ def _render_all(cfg: RenderConfig, run_dir: Path, device: torch.device, ctx: Sta
     ctx.outputs.update({"split": cfg.split, "views": str(len(views))})
     ctx.extra.update({
         "run": cfg.run_name, "step": step, "sh_degree": degree, "device": device.type,
+        "encoding": dataset.encoding,
         "render_fps": round(fps, 3) if fps else None,
         "size": [int(views[0].width), int(views[0].height)] if views else None,
         "depth": {"npy": "float32 z-depth in scene units, 0 where nothing is hit",
@@ -136,7 +141,8 @@ def _render_all(cfg: RenderConfig, run_dir: Path, device: torch.device, ctx: Sta
 
     ply = model.to_ply()
     if ply is not None:  # a NeRF has none
-        write_gaussian_ply(ctx.staging / "point_cloud.ply", ply)
+        # for other viewers, which show SH colours as display values: encoded as the photos were
+        write_gaussian_ply(ctx.staging / "point_cloud.ply", encoded_colours(ply, dataset.encoding))
         ctx.outputs["point_cloud"] = "point_cloud.ply"
         ctx.extra["gaussians"] = len(ply)
     grid = model.medium_grid(cfg.medium_resolution)
@@ -149,7 +155,8 @@ def _render_all(cfg: RenderConfig, run_dir: Path, device: torch.device, ctx: Sta
         write_cameras_json(ctx.staging / "cameras.json", dataset.views)
         ctx.outputs["cameras"] = "cameras.json"
         if grid is not None:  # a medium: the Gaussians' colours are the clean scene's, the sky its background
-            write_clean_scene(ctx.staging / "clean_scene.json", "point_cloud.ply", grid["background"], degree,
+            write_clean_scene(ctx.staging / "clean_scene.json", "point_cloud.ply",
+                              encode(np.asarray(grid["background"], np.float64), dataset.encoding), degree,
                               dataset.views)
             ctx.outputs["clean_scene"] = "clean_scene.json"
     rate = f"{fps:.1f} FPS" if fps else "no views"
@@ -173,7 +180,7 @@ def _render_view(model, view, sh_degree: int, backend: str, device: torch.device
 
 
 def _write_video(cfg: RenderConfig, model, dataset, degree: int, device, path: Path) -> tuple[int, float | None]:
-    from .io import maps
+    from .io.encoding import to_uint8
     from .io.video import side_by_side, write_video
     from .scene.paths import interp_path, orbit_path
 
@@ -189,7 +196,7 @@ def _write_video(cfg: RenderConfig, model, dataset, degree: int, device, path: P
                 t0 = time.perf_counter()
                 out = _render_view(model, view, degree, cfg.backend, device)
                 clock["s"] += time.perf_counter() - t0
-                yield side_by_side(maps.to_uint8(out["rgb"]), maps.to_uint8(out["clean"]))
+                yield side_by_side(to_uint8(out["rgb"], dataset.encoding), to_uint8(out["clean"], dataset.encoding))
                 bar.update(task, advance=1)
 
     count = write_video(path, frames(), cfg.fps)

@@ -193,7 +193,8 @@ class ClientView(threading.Thread):
     def _show(self, frame, still: bool) -> None:
         from .model.frames import display
 
-        image = display(frame, self.app.mode.value, float(self.app.blend.value), self.app.scene.depth_range)
+        image = display(frame, self.app.mode.value, float(self.app.blend.value), self.app.scene.depth_range,
+                        self.app.scene.dataset.encoding)
         # the depth lets the browser hide the cameras and points behind the rendered surfaces
         depth = np.where(frame["depth"] > 0, frame["depth"], BEYOND).astype(np.float32)
         self.client.scene.set_background_image(image, format="jpeg", jpeg_quality=JPEG_QUALITY[int(still)],
@@ -274,7 +275,9 @@ class Viewer:
         if not tracks:
             return None
         xyz = np.array([t.xyz for t in tracks], dtype=np.float32)
-        rgb = (np.clip(np.array([t.rgb for t in tracks]), 0, 1) * 255).astype(np.uint8)
+        from .io.encoding import to_uint8
+
+        rgb = to_uint8(np.clip(np.array([t.rgb for t in tracks]), 0, 1), self.scene.dataset.encoding)
         return self.server.scene.add_point_cloud("/sfm_points", points=xyz, colors=rgb,
                                                  point_size=0.006 * float(self.scene.dataset.scene_radius))
 
@@ -358,9 +361,10 @@ def save_frame(out_dir: Path, name: str, frame: dict[str, np.ndarray], mode: str
     target = Path(out_dir) / name
     staging = new_staging_dir(target)
     for m in MODES:
-        maps.write_png(staging / f"{m}.png", display(frame, m, 1.0, scene.depth_range))
+        maps.write_png(staging / f"{m}.png", display(frame, m, 1.0, scene.depth_range, scene.dataset.encoding))
     if blend < 1.0:
-        maps.write_png(staging / f"rgb_medium_{blend:.2f}.png", display(frame, "rgb", blend))
+        maps.write_png(staging / f"rgb_medium_{blend:.2f}.png",
+                       display(frame, "rgb", blend, encoding=scene.dataset.encoding))
     maps.write_npy(staging / "depth.npy", frame["depth"])
     height, width = frame["depth"].shape[:2]
     record = {"run": scene.name, "step": scene.step, "mode": mode, "medium_blend": blend,

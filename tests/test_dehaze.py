@@ -237,7 +237,8 @@ def two_fog_views(tmp_path) -> Path:
 
 def test_command_writes_every_output_and_skips_when_up_to_date(two_fog_views, tmp_path):
     out = tmp_path / "out"
-    result = invoke("dehaze", two_fog_views, "-o", out)
+    # the sample's values are linear light (its metadata.json says so; the copies here have none beside them)
+    result = invoke("dehaze", two_fog_views, "-o", out, "--encoding", "linear")
     assert result.exit_code == 0, result.output
     assert str(out) in result.output.replace("\n", "")
     airlight = json.loads((out / "airlight.json").read_text())
@@ -260,9 +261,9 @@ def test_command_writes_every_output_and_skips_when_up_to_date(two_fog_views, tm
     assert manifest["status"] == "done" and manifest["stage"] == "dehaze"
     assert manifest["config"]["medium"] == "fog" and manifest["extra"]["images"] == 2
 
-    again = invoke("dehaze", two_fog_views, "-o", out)
+    again = invoke("dehaze", two_fog_views, "-o", out, "--encoding", "linear")
     assert again.exit_code == 0 and "up to date" in again.output
-    forced = invoke("dehaze", two_fog_views, "-o", out, "--force")
+    forced = invoke("dehaze", two_fog_views, "-o", out, "--force", "--encoding", "linear")
     assert forced.exit_code == 0 and "up to date" not in forced.output
     assert json.loads((out / "manifest.json").read_text())["started"] >= manifest["started"]
 
@@ -298,3 +299,20 @@ def test_command_as_a_process_fails_with_one_line(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == ["error: /nonexistent/photos: image folder not found"]
     assert proc.stdout == ""
+
+
+def test_an_srgb_photo_is_dehazed_in_linear_light_and_encoded_back(two_fog_views, tmp_path):
+    """SPEC §1a: a photo with no record beside it is sRGB; haze-lines runs on its linear light and the
+    restored image is written sRGB again, so that it is the linear restoration encoded."""
+    from pipelines.io.encoding import decode_table, to_uint8
+
+    out = tmp_path / "srgb"
+    result = invoke("dehaze", two_fog_views, "-o", out)  # auto: no metadata.json beside images/ -> srgb
+    assert result.exit_code == 0, result.output
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["extra"]["encoding"] == "srgb"
+    photo = cv2.imread(str(two_fog_views / "0000.png"), cv2.IMREAD_UNCHANGED)[:, :, ::-1]
+    library = dehaze_image(decode_table("srgb")[photo])
+    assert json.loads((out / "airlight.json").read_text())["0000.png"] == pytest.approx(library.airlight, abs=1e-6)
+    restored = cv2.imread(str(out / "restored" / "0000.png"), cv2.IMREAD_UNCHANGED)[:, :, ::-1]
+    assert np.array_equal(restored, to_uint8(library.restored, "srgb"))

@@ -88,6 +88,7 @@ def decode_table(encoding: str) -> np.ndarray:
 
 
 def to_uint8(linear: np.ndarray, encoding: str) -> np.ndarray:
-    """Linear light [.., 3] -> the 8-bit file values under ``encoding`` (rounded, clipped to [0, 255])."""
-    values = encode(np.asarray(linear, np.float64), encoding)
-    return np.clip(np.round(values * 255.0), 0, 255).astype(np.uint8)
+    """Linear light [.., 3] -> the 8-bit file values under ``encoding`` (rounded, clipped to [0, 255], NaN 0)."""
+    from .maps import to_uint8 as quantize
+
+    return quantize(encode(np.asarray(linear, np.float64), encoding))

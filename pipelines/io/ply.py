@@ -54,6 +54,25 @@ def sh_dc_to_rgb(sh_dc: np.ndarray) -> np.ndarray:
     return np.asarray(sh_dc, dtype=np.float64) * SH_C0 + 0.5
 
 
+def encoded_colours(g: GaussianPly, encoding: str) -> GaussianPly:
+    """``g`` with its colours taken from linear light to the files' ``encoding`` (SPEC §1a), for viewers that
+    show SH colours as they are: the base colour c = 0.5 + C0·f_dc becomes encode(c), and the higher bands,
+    which vary the colour around it with the view, are scaled by the curve's slope at c (the first-order
+    change; exact for the base colour, for a view-independent Gaussian and for ``linear``)."""
+    from .encoding import encode
+
+    if encoding == "linear":
+        return g
+    base = sh_dc_to_rgb(g.sh_dc)
+    step = 1e-4
+    slope = (encode(base + step, encoding) - encode(np.maximum(base - step, 0.0), encoding)) / (
+        base + step - np.maximum(base - step, 0.0))
+    from dataclasses import replace
+
+    return replace(g, sh_dc=rgb_to_sh_dc(encode(np.clip(base, 0.0, None), encoding)).astype(g.sh_dc.dtype),
+                   sh_rest=(g.sh_rest * slope[:, None, :]).astype(g.sh_rest.dtype))
+
+
 def write_gaussian_ply(path: Path, g: GaussianPly) -> Path:
     from plyfile import PlyData, PlyElement
 

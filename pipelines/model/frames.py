@@ -1,6 +1,7 @@
 """One camera of a trained model as the images a person looks at: what `render` writes and the viewer shows.
 
-`render_frame` renders every component of one camera into numpy arrays (the images clamped to [0, 1]);
+`render_frame` renders every component of one camera into numpy arrays (the images clamped to [0, 1], in
+linear light; `display` and `render` encode them with the photos' encoding);
 `render` writes them to disk and `view` sends them to the browser, so the two cannot disagree.
 `display` turns a frame into the 8-bit picture of one viewer mode, and `blend_medium` is its slider.
 """
@@ -59,14 +60,18 @@ def blend_medium(frame: dict[str, np.ndarray], amount: float) -> np.ndarray:
 
 
 def display(frame: dict[str, np.ndarray], mode: str, blend: float = 1.0,
-            depth_range: tuple[float, float] | None = None) -> np.ndarray:
+            depth_range: tuple[float, float] | None = None, encoding: str = "linear") -> np.ndarray:
     """The uint8 [H, W, 3] picture of one mode: rgb (through ``blend_medium``), clean, medium, depth
-    (turbo, near red; ``depth_range`` or the frame's own 2nd-98th percentile) or transmission."""
+    (turbo, near red; ``depth_range`` or the frame's own 2nd-98th percentile) or transmission. The frame is
+    in linear light; rgb, clean and medium are encoded with the photos' ``encoding`` (SPEC §1a)."""
+    from ..io.encoding import encode
     from ..io.maps import colorize_depth, to_uint8
 
     if mode == "rgb":
-        return to_uint8(blend_medium(frame, blend))
-    if mode in ("clean", "medium", "transmission"):
+        return to_uint8(encode(blend_medium(frame, blend), encoding))
+    if mode in ("clean", "medium"):
+        return to_uint8(encode(np.clip(frame[mode], 0.0, 1.0), encoding))
+    if mode == "transmission":
         return to_uint8(np.clip(frame[mode], 0.0, 1.0))
     if mode == "depth":
         lo, hi = depth_range if depth_range is not None else (None, None)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from ..options import force_opt, images_arg, medium_opt, output_opt
+from ..options import encoding_opt, force_opt, images_arg, medium_opt, output_opt
 
 
 @click.command("dehaze")
@@ -16,8 +16,10 @@ from ..options import force_opt, images_arg, medium_opt, output_opt
 @click.option("--t-min", type=float, default=0.1, show_default=True,
               help="Lowest transmission allowed (keeps the restoration from amplifying noise).")
 @click.option("--skip-bad", is_flag=True, help="Skip unreadable images with a warning instead of failing.")
+@encoding_opt
 @force_opt
-def command(images: Path, out: Path, medium_kind: str, t_min: float, skip_bad: bool, force: bool) -> None:
+def command(images: Path, out: Path, medium_kind: str, t_min: float, skip_bad: bool, encoding: str,
+            force: bool) -> None:
     """Single-image haze-lines on every photo in IMAGES (a folder, or one photo), written to OUT.
 
     Per photo: the airlight (Berman et al., ICCP 2017; water: the veiling light), the transmission
@@ -33,4 +35,5 @@ def command(images: Path, out: Path, medium_kind: str, t_min: float, skip_bad: b
     """
     from pipelines.dehaze import DehazeConfig, run
 
-    run(DehazeConfig(images=images, out=out, medium=medium_kind, t_min=t_min, skip_bad=skip_bad, force=force))
+    run(DehazeConfig(images=images, out=out, medium=medium_kind, t_min=t_min, skip_bad=skip_bad, force=force,
+                     encoding=encoding))
