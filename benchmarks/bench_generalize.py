@@ -8,6 +8,7 @@ the oracle and the ceiling, median and worst per family.
     .venv/bin/python benchmarks/bench_generalize.py --train-args "--medium-tv 0"   # a change, on every scene
     .venv/bin/python benchmarks/bench_generalize.py --jitter 0.1 --models hybrid --tag affine \
         --train-args "--appearance affine"          # photos of changing exposure, runs kept as hybrid-affine
+    .venv/bin/python benchmarks/bench_generalize.py --encodings srgb  # every scene as a camera writes it only
 
 A setting tuned on the scenes of one renderer is tuned to that renderer, so every default is judged on
 three families at once (``FAMILY``):
@@ -21,6 +22,11 @@ three families at once (``FAMILY``):
   lit from above), an independent renderer's physics, none of whose light transport the model shares;
 - ``real``: real photos of a clear capture (``../shared/data/beer``, 71 photos, its COLMAP model imported)
   under a known medium (`synth --over`, with the depth of a 3dgs run trained once on all of them).
+
+Each family is judged in both encodings (``--encodings linear,srgb``, SPEC §1a): every source renders (or,
+for the real family, lays its medium on) in linear light, and the scene's files hold that light as it is
+(``linear``) or sRGB-encoded as a camera writes a photo (``srgb``; `synth --encoding srgb`). The workspace
+reads the encoding from the scene's metadata.json; the summaries are per family, kind and encoding.
 
 Each scene is made once and cached under ``--cache`` with its poses imported and seeded; changed
 settings make it again (the real family's capture and its depth run are cached too).
@@ -149,12 +155,24 @@ def make_capture(cache: Path, name: str) -> Path:
     return work
 
 
-def make_scene(cache: Path, name: str, mode: str, more: dict[str, object] | None = None) -> tuple[Path, Path]:
+ENCODINGS = ("linear", "srgb")
+
+
+def scene_encoding(scene: Path) -> str:
+    """The encoding a scene's files hold its light in (its metadata.json; synth scenes from before: linear)."""
+    return json.loads((scene / "metadata.json").read_text()).get("encoding", "linear")
+
+
+def make_scene(cache: Path, name: str, mode: str, more: dict[str, object] | None = None,
+               encoding: str = "linear") -> tuple[Path, Path]:
     """(scene folder, its workspace with calibrate and seed done), made once per settings; ``more``: synth
-    options on top of the scene's own (e.g. exposure-jitter)."""
+    options on top of the scene's own (e.g. exposure-jitter); ``encoding``: how its files hold the light
+    (linear scenes keep the cache folder they had before encodings existed)."""
     kind, options = SCENES[name]
     views, size, _ = MODES[mode]
     options = {**options, **(more or {})}
+    if encoding != "linear" or "capture" in options:  # --over's default is the capture's encoding: say it
+        options["encoding"] = encoding
     if "capture" in options:  # real photos: the capture's size and the views the scene names
         capture = make_capture(cache, str(options.pop("capture")))
         args = ["--over", str(capture), "--run", "depth", "--gt", "test", "--inscatter",
@@ -208,6 +226,9 @@ def jittered_workspace(scene: Path, work: Path, sigma: float, seed: int = 0) -> 
     import cv2
     import numpy as np
 
+    sys.path.insert(0, str(REPO))
+    from pipelines.io.encoding import decode, encode
+
     base = work.parent / f"jitter-{sigma:g}-{seed}"
     images = base / "images"
     if not (base / "exposure.json").exists():
@@ -217,13 +238,14 @@ def jittered_workspace(scene: Path, work: Path, sigma: float, seed: int = 0) -> 
         for path in sorted((scene / "images").iterdir()):
             gain = np.exp(rng.normal(0.0, sigma, 3))
             photo = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)[..., ::-1].astype(np.float64) / 255.0
-            cv2.imwrite(str(images / path.name),
-                        np.round(np.clip(photo * gain, 0, 1) * 255).astype(np.uint8)[..., ::-1].copy())
+            encoding = scene_encoding(scene)  # a camera's gain acts on linear light
+            lifted = encode(np.clip(decode(photo, encoding) * gain, 0, 1), encoding)
+            cv2.imwrite(str(images / path.name), np.round(lifted * 255).astype(np.uint8)[..., ::-1].copy())
             gains[path.name] = [float(g) for g in gain]
         (base / "exposure.json").write_text(json.dumps({"sigma": sigma, "seed": seed, "gains": gains}))
     sparse = recoloured_model(scene / "sparse" / "0", images, base / "sparse")
     jittered = base / "work"
-    _cli("calibrate", str(images), "-o", str(jittered), "--colmap", str(sparse))
+    _cli("calibrate", str(images), "-o", str(jittered), "--colmap", str(sparse), "--encoding", scene_encoding(scene))
     _cli("seed", str(jittered))
     return jittered
 
@@ -234,7 +256,8 @@ def clean_workspace(scene: Path, work: Path) -> Path:
     foggy photos' colours)."""
     clean = work.parent / "work-clean"
     sparse = recoloured_model(scene / "sparse" / "0", scene / "gt" / "clean", work.parent / "sparse-clean")
-    _cli("calibrate", str(scene / "gt" / "clean"), "-o", str(clean), "--colmap", str(sparse))
+    _cli("calibrate", str(scene / "gt" / "clean"), "-o", str(clean), "--colmap", str(sparse),
+         "--encoding", scene_encoding(scene))  # gt/clean is written as the photos are
     _cli("seed", str(clean))
     return clean
 
@@ -267,8 +290,9 @@ def _round(value):
     return round(value, 4) if abs(value) >= 0.01 or value == 0 else float(f"{value:.4g}")
 
 
-def scene_line(name: str, kind: str, rows: dict[str, dict]) -> dict[str, object]:
+def scene_line(name: str, kind: str, rows: dict[str, dict], encoding: str = "linear") -> dict[str, object]:
     line: dict[str, object] = {"bench": "generalize", "scene": name, "family": family(name), "kind": kind,
+                               "encoding": encoding,
                                "settings": SCENES[name][1], **{m: {k: _round(v) for k, v in r.items()}
                                                                for m, r in rows.items()}}
     base, hyb = rows.get("3dgs"), rows.get("hybrid")
@@ -302,10 +326,11 @@ WORST_GAIN = 2.0  # ... at least this in every scene
 CEILING_SEEN = 2.0  # the median scene within this of the ceiling where the true transmission exceeds 0.3
 
 
-def summary(kind: str, lines: list[dict], family_name: str | None = None) -> dict[str, object]:
-    """Median and worst of one kind of scene of one family, and the goals of issue 33 checked."""
+def summary(kind: str, lines: list[dict], family_name: str | None = None,
+            encoding: str | None = None) -> dict[str, object]:
+    """Median and worst of one kind of scene of one family (in one encoding), and the goals of issue 33 checked."""
     out: dict[str, object] = {"bench": "generalize_summary", "family": family_name, "kind": kind,
-                              "scenes": len(lines)}
+                              "encoding": encoding, "scenes": len(lines)}
 
     def stat(key: str, sub: str | None = None):
         values = [(l[sub][key] if sub else l[key]) for l in lines if (l.get(sub, {}) if sub else l).get(key) is not None]
@@ -374,6 +399,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None, help="also append the JSON lines to this file")
     parser.add_argument("--tag", default="", help="name the runs of the models with a medium <model>-TAG, so that "
                                                   "runs of other --train-args on a scene are kept beside them")
+    parser.add_argument("--encodings", default=",".join(ENCODINGS),
+                        help="how the scenes' files hold their light: comma-separated linear, srgb [both]")
     parser.add_argument("--jitter", type=float, default=0.0, help="multiply every photo by a per-view RGB gain "
                                                                    "exp(N(0, S²)) (a camera whose exposure and "
                                                                    "white balance change), every model trained on them")
@@ -388,13 +415,16 @@ def main() -> None:
     unknown = [n for n in names if n not in SCENES]
     if unknown:
         parser.error(f"unknown scene(s) {', '.join(unknown)}; choose from {', '.join(SCENES)}")
+    encodings = [e for e in args.encodings.split(",") if e]
+    if any(e not in ENCODINGS for e in encodings) or not encodings:
+        parser.error(f"unknown encoding in {args.encodings!r}; choose from {', '.join(ENCODINGS)}")
     models = [m for m in args.models.split(",") if m]
     extra, reuse = shlex.split(args.train_args), set(args.reuse.split(","))
     lines: list[dict] = []
     t0 = time.perf_counter()
-    for name in names:
+    for name, encoding in ((n, e) for e in encodings for n in names):
         kind = SCENES[name][0]
-        scene, work = make_scene(args.cache, name, mode)
+        scene, work = make_scene(args.cache, name, mode, encoding=encoding)
         if args.jitter > 0:
             work = jittered_workspace(scene, work, args.jitter)
         medium_run = {m: f"{m}-{args.tag}" if args.tag and m not in ("3dgs", "nerf") else m for m in models}
@@ -405,16 +435,18 @@ def main() -> None:
                                       "ceiling" in reuse)
             rows["ceiling"] = {k: v for k, v in ceiling.items()
                                if k not in ("oracle_surfaces", "airlight_err", "airlight_err_effective")}
-        line = scene_line(name, kind, rows)
+        line = scene_line(name, kind, rows, encoding)
         lines.append(line)
         _emit(line, args.out)
-    for fam in FAMILIES:
-        for kind in ("fog", "water", "clear"):
-            chosen = [l for l in lines if l["kind"] == kind and l["family"] == fam]
-            if chosen:
-                _emit(summary(kind, chosen, fam), args.out)
+    for encoding in encodings:
+        for fam in FAMILIES:
+            for kind in ("fog", "water", "clear"):
+                chosen = [l for l in lines if l["kind"] == kind and l["family"] == fam and l["encoding"] == encoding]
+                if chosen:
+                    _emit(summary(kind, chosen, fam, encoding), args.out)
     _emit({"bench": "generalize_run", "mode": mode, "steps": steps, "scenes": len(lines), "models": models,
-           "ceiling": args.ceiling, "train_args": args.train_args, "tag": args.tag, "jitter": args.jitter, "wall_min": round((time.perf_counter() - t0) / 60, 1)}, args.out)
+           "ceiling": args.ceiling, "train_args": args.train_args, "tag": args.tag, "jitter": args.jitter,
+           "encodings": encodings, "wall_min": round((time.perf_counter() - t0) / 60, 1)}, args.out)
 
 
 def _emit(line: dict, out: Path | None) -> None:

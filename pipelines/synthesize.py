@@ -46,6 +46,7 @@ from . import __version__
 from .common import atomic
 from .common.console import info, progress
 from .common.errors import UserError
+from .io import encoding as encodings
 
 PRESETS = ("clear", "fog", "underwater")
 PHASES = ("hg", "sggx")
@@ -138,6 +139,10 @@ class SynthConfig:
     over: Optional[Path] = None                  # a workspace with calibrate and a run trained on clear photos
     run: Optional[str] = None                    # --over: the run whose depth lays the medium
     transmission: Optional[float] = None         # --over: the extinction giving this median transmission
+    # how images/ and gt/clean/ store the linear light rendered (SPEC §1a): "linear" | "srgb";
+    # None: linear, or with --over the capture's own encoding (its photos are decoded, the medium laid on
+    # in linear light, and the result encoded back as the camera did)
+    encoding: Optional[str] = None
 
     @property
     def image_size(self) -> tuple[int, int]:
@@ -336,6 +341,8 @@ def config_record(cfg: SynthConfig, medium: dict[str, object]) -> dict[str, obje
     record["size"] = list(cfg.image_size) if cfg.over is None else None
     if not cfg.exposure_jitter:
         record.pop("exposure_jitter")  # scenes without it keep the metadata they had before it existed
+    if cfg.encoding is None:
+        record.pop("encoding")  # likewise: the resolved encoding is recorded at the top of metadata.json
     # the ray caster's scenes keep the metadata they had before the other sources existed
     extra = {"raycast": (), "mitsuba": ("renderer", "albedo", "spp", "max_depth")}[cfg.renderer]
     if cfg.over is not None:
@@ -418,6 +425,20 @@ def _over_source(cfg: SynthConfig, medium_params: dict[str, object]):
                        describe={"capture": str(work), "run": run_dir.name, "run_step": step})
 
 
+def scene_encoding(cfg: SynthConfig) -> str:
+    """The encoding images/ and gt/clean/ are written in: ``--encoding``, else linear, or with --over the
+    capture's (SPEC §1a: a camera's photos are sRGB; the laid medium is added in linear light between)."""
+    if cfg.encoding is not None:
+        if cfg.encoding not in encodings.ENCODINGS:
+            raise UserError(f"unknown --encoding {cfg.encoding!r} (choose {', '.join(encodings.ENCODINGS)})")
+        return cfg.encoding
+    if cfg.over is not None:
+        from .scene.dataset import read_encoding
+
+        return read_encoding(Path(cfg.over) / "calibrate")[0]
+    return "linear"
+
+
 def photo_colours(points: list, photos: list[np.ndarray]) -> list:
     """The points with the colour real SfM gives them (COLMAP: the mean over a point's observations of the
     photo's pixel there), the medium and the noise included; the clean colour would hand the truth to any
@@ -436,6 +457,7 @@ def run(cfg: SynthConfig) -> Path:
     from .synth.colmap_text import write_model
 
     medium_params = validate(cfg)
+    encoding = scene_encoding(cfg)
     out = Path(cfg.out)
     _check_out(out, cfg.overwrite)
     if cfg.over is not None and not Path(cfg.over).is_dir():
@@ -476,9 +498,10 @@ def run(cfg: SynthConfig) -> Path:
                 if cfg.noise_std > 0:
                     observed = observed + noise_rng.normal(0.0, cfg.noise_std, observed.shape).astype(np.float32)
                 stem = Path(cam.name).stem
-                photos.append(_to_u8(observed))
+                # rendered (or laid on) in linear light; written as a camera of this encoding would
+                photos.append(_to_u8(encodings.encode(observed, encoding)))
                 _write_png(staging / "images" / cam.name, photos[-1])
-                _write_png(staging / "gt" / "clean" / cam.name, _to_u8(view.clean))
+                _write_png(staging / "gt" / "clean" / cam.name, _to_u8(encodings.encode(view.clean, encoding)))
                 if i in gt_views:
                     _write_npy(staging / "gt" / "depth" / f"{stem}.npy", view.depth.astype(np.float32))
                     _write_npy(staging / "gt" / "transmission" / f"{stem}.npy", view.transmittance.astype(np.float32))
@@ -507,6 +530,7 @@ def run(cfg: SynthConfig) -> Path:
         atomic.write_json(staging / "metadata.json", {
             "format_version": FORMAT_VERSION,
             "generator": "scatter-recon synth",
+            "encoding": encoding,
             "versions": _versions(),
             "config": config_record(cfg, medium_params),
             "seeds": {"seed": cfg.seed, "noise_seed": cfg.noise_seed},
@@ -518,7 +542,9 @@ def run(cfg: SynthConfig) -> Path:
                 "poses": "COLMAP world-to-camera, OpenCV axes (x right, y down, z forward)",
                 "pixels": "pixel (col, row) centre at (col + 0.5, row + 0.5)",
                 "depth": "camera-space z, inf where the ray hits nothing",
-                "images": "linear radiance in [0, 1] quantised to 8 bits, no gamma",
+                "images": {"linear": "linear radiance in [0, 1] quantised to 8 bits, no gamma",
+                           "srgb": "linear radiance in [0, 1] encoded with the sRGB curve, quantised to 8 bits "
+                                   "(as a camera writes a photo); gt/clean likewise"}[encoding],
             },
             "images": names,
             "test_images": [names[i] for i in test_views],

@@ -6,6 +6,8 @@ distance r along each pixel's ray), becomes the photo of the same scene in a hom
     fog    I = J t + (A + s E f_HG(ω_l → −d)) (1 − t),   t = e^{−σ r}     (s: sun in-scatter weight)
     water  I = J e^{−β_D r} + B∞ (1 − e^{−β_B r})                        (SeaThru, per channel)
 
+The law holds in linear light (SPEC §1a): J is the photo decoded with the capture's encoding (the dataset
+decodes it), the medium is laid on there, and `synth` encodes the result back as the camera did.
 The clean truth is the photo itself, the poses and points are the capture's, the transmittance t (fog)
 or e^{−β_D r} (water) and the in-scatter S = I − J t are exact by construction. Single scattering with a
 sun that the medium does not dim: the real photos bring the texture, the lighting and the camera of a

@@ -89,6 +89,10 @@ def _size(text: str) -> tuple[int, int]:
 @click.option("--run", "run", default=None, help="--over: the train run whose depth lays the medium [the newest].")
 @click.option("--transmission", type=float, default=None,
               help="--over: set the extinction so that the median pixel keeps this transmittance [fog: 0.35].")
+@click.option("--encoding", type=click.Choice(["linear", "srgb"]), default=None,
+              help="How images/ and gt/clean/ store the light the scene is rendered in: linear (the values as "
+                   "they are) or srgb (encoded as a camera writes a photo); recorded in metadata.json, which "
+                   "calibrate reads [linear; --over: the capture's encoding].")
 @overwrite_opt
 def command(out: Path, **opts) -> None:
     """Render a synthetic scene seen through fog or water into OUT, with its ground truth.
