@@ -39,7 +39,7 @@ from ..raster import Camera, rasterize
 from . import gaussians as G
 from .base import ModelSpec, Render, option
 from .gaussians import scene_extent
-from .medium import MediumField, MediumInit
+from .medium import HG_G_MAX, LIGHT_TRANSMITTANCES, PHASES, MediumField, MediumInit
 from .medium_init import dehazed_track_colours, initial_medium, up_direction
 from .medium_native import KERNELS
 from .medium_native import total_variation as native_total_variation
@@ -50,6 +50,7 @@ from .splat import GaussianSplatModel, SplatOptions, start_gains
 FAR_MARGIN = 1.5  # the far bound is at least this many times the farthest seed point's distance
 CLEAN_FAR = ("sky", "photo")
 SEED_COLOURS = ("photo", "dehazed")
+VEIL_RATIOS = ("off", "learn")
 
 
 @dataclass(frozen=True)
@@ -112,6 +113,21 @@ class HybridOptions(SplatOptions):
                          choices=KERNELS)
     precision: str = option("auto", "--medium-precision", "bf16 autocast for the medium branch: on CUDA (auto), "
                             "everywhere (bf16) or never.", choices=("auto", "bf16", "fp32"))
+    # SPEC §1-2 revised (issue 41); each default is the model before them, bit for bit
+    veil_ratio: str = option("off", "--veil-ratio", "Fog: the veil's own extinction sigma_B = kappa * sigma_D, "
+                             "kappa a learned ratio per channel started from the SfM tracks' two-extinction "
+                             "fit (learn), or one extinction for both (off).", choices=VEIL_RATIOS)
+    phase: str = option("sggx", "--phase", "The medium's phase function: SGGX microflakes, or their mixture "
+                        "with a learned Henyey-Greenstein lobe (w, g global), which can scatter forward.",
+                        choices=PHASES)
+    phase_weight: float = option(0.5, "--phase-weight", "With --phase mixture: the Henyey-Greenstein share w "
+                                 "at the start, in (0, 1).")
+    phase_g: float = option(0.7, "--phase-g", "With --phase mixture: the Henyey-Greenstein asymmetry g at the "
+                            "start, in (-0.95, 0.95).")
+    light_transmittance: str = option("off", "--light-transmittance", "The sun's light through the medium "
+                                      "toward it: not attenuated (off), or the closed form of the height trend's "
+                                      "exponential fog over at most the scene box's diagonal (height).",
+                                      choices=LIGHT_TRANSMITTANCES)
 
     def check(self) -> None:
         super().check()
@@ -141,6 +157,19 @@ class HybridOptions(SplatOptions):
                 raise ValueError(f"{flag} must be ≥ 0, got {getattr(self, name)}")
         if self.tv_weight < 0:
             raise ValueError(f"medium tv_weight must be ≥ 0, got {self.tv_weight}")
+        if self.veil_ratio not in VEIL_RATIOS:
+            raise ValueError(f"--veil-ratio must be one of {', '.join(VEIL_RATIOS)}, got {self.veil_ratio!r}")
+        if self.veil_ratio == "learn" and self.kind != "fog":
+            raise ValueError("--veil-ratio learn is for --medium fog (water learns its back-scatter as a field)")
+        if self.phase not in PHASES:
+            raise ValueError(f"--phase must be one of {', '.join(PHASES)}, got {self.phase!r}")
+        if not 0 < self.phase_weight < 1:
+            raise ValueError(f"--phase-weight must be in (0, 1), got {self.phase_weight}")
+        if not abs(self.phase_g) < HG_G_MAX:
+            raise ValueError(f"--phase-g must be in (-{HG_G_MAX}, {HG_G_MAX}), got {self.phase_g}")
+        if self.light_transmittance not in LIGHT_TRANSMITTANCES:
+            raise ValueError(f"--light-transmittance must be one of {', '.join(LIGHT_TRANSMITTANCES)}, got "
+                             f"{self.light_transmittance!r}")
 
     def updated(self, values):
         values = dict(values)
@@ -248,10 +277,14 @@ class HybridModel(GaussianSplatModel):
                     group.update(hold_steps=cfg.colour_hold, hold_scale=0.1)
         p = self.medium.params
         groups.append({"name": "medium_grid", "params": [p["grid"]], "lr": cfg.lr, "lr_final": cfg.lr_final})
-        scale = [p["log_sigma_scale"]] + ([p["height_rate"]] if cfg.height_trend else [])
+        # the global log-scales' rate: the height rate (with --medium-height-trend) and fog's log κ
+        scale = ([p["log_sigma_scale"]] + ([p["height_rate"]] if cfg.height_trend else [])
+                 + ([p["log_veil_ratio"]] if "log_veil_ratio" in p else []))
         groups.append({"name": "medium_scale", "params": scale, "lr": cfg.scale_lr,
                        "lr_final": cfg.scale_lr_final})
-        groups.append({"name": "medium_lights", "params": [p["log_ambient"], p["log_sun"], p["sun_dir"]],
+        # the lights' rate: the phase mixture's two numbers shape the sun's term as its direction does
+        phase = [p[name] for name in ("phase_weight_logit", "phase_g_raw") if name in p]
+        groups.append({"name": "medium_lights", "params": [p["log_ambient"], p["log_sun"], p["sun_dir"], *phase],
                        "lr": cfg.lights_lr, "lr_final": cfg.lights_lr_final})
         # the far colour is seen only by rays that hit nothing: it cannot take haze off the surfaces
         groups.append({"name": "medium_far", "params": [p["background_logit"]], "lr": cfg.far_lr,
@@ -267,7 +300,13 @@ class HybridModel(GaussianSplatModel):
 
     @torch.no_grad()
     def log_values(self) -> dict[str, Any]:
-        return {"airlight": [round(float(a), 5) for a in self.medium.airlight()]}
+        m = self.medium
+        values = {"airlight": [round(float(a), 5) for a in m.airlight()]}
+        if m.veil:
+            values["veil_ratio"] = [round(float(k), 5) for k in m.veil_ratio]
+        if m.phase == "mixture":
+            values["phase_weight"], values["phase_g"] = round(float(m.phase_weight), 5), round(float(m.phase_g), 5)
+        return values
 
     @torch.no_grad()
     def artifacts(self) -> dict[str, dict[str, Any]]:
@@ -291,9 +330,19 @@ class HybridModel(GaussianSplatModel):
             "height_rate_definition": "k in sigma * exp(-k h), h the height above the scene box centre along up, "
                                       "per world unit (the scale height is 1 / k)",
             "up": vec(m.up),
+            "veil_ratio": vec(m.veil_ratio) if m.veil else None,
+            "veil_ratio_definition": "kappa in sigma_B = kappa * sigma_D per channel (fog with --veil-ratio learn; "
+                                     "null: one extinction for the direct signal and the veil)",
+            "phase": {"kind": m.phase,
+                      "weight": float(m.phase_weight) if m.phase == "mixture" else 0.0,
+                      "g": float(m.phase_g) if m.phase == "mixture" else None,
+                      "definition": "f_p = (1 - weight) f_SGGX + weight f_HG(g), cos theta = -omega_light . "
+                                    "omega_camera (g > 0: bright looking toward the sun)"},
+            "light_transmittance": m.light,
             "far": self.far, "grid_resolution": m.resolution,
             "init": {"airlight": list(self.init.airlight), "sigma": list(self.init.sigma),
                      "sigma_back": list(self.init.sigma_back) if self.init.sigma_back else None,
+                     "veil_ratio": list(self.init.veil_ratio) if m.veil else None,
                      "source": self.config.init},
             "units": "radiance in the units of the input images ([0, 1]); extinction per world unit",
         }
@@ -303,7 +352,8 @@ class HybridModel(GaussianSplatModel):
     def medium_grid(self, resolution: int) -> dict[str, np.ndarray]:
         """The field at ``resolution``³ nodes spanning the scene box (corners included), axes x, y, z in that
         order ([X, Y, Z, 3] arrays), and the global lights. ``sigma_t`` is the extinction of the direct
-        signal (fog: σ_t; water: σ_D), ``sigma_back`` water's back-scatter extinction σ_B."""
+        signal (fog: σ_t; water: σ_D), ``sigma_back`` water's back-scatter extinction σ_B (and fog's κ σ_D
+        with the veil ratio)."""
         if resolution < 2:
             raise ValueError(f"medium grid resolution must be at least 2, got {resolution}")
         m = self.medium
@@ -325,7 +375,7 @@ class HybridModel(GaussianSplatModel):
                "ambient": vec(m.ambient), "sun_radiance": vec(m.sun_radiance),
                "sun_direction": vec(m.sun_direction), "background": vec(m.background),
                "airlight": vec(m.airlight())}
-        if m.kind == "water":
+        if m.kind == "water" or m.veil:
             out["sigma_back"] = grid("sigma_back")
         return out
 
@@ -385,8 +435,10 @@ def build_hybrid(init: GaussianPly, dataset, cfg, model_class: type = HybridMode
     start = initial_medium(dataset, mcfg, gains)
     if mcfg.seed_colours == "dehazed" and dataset.images:
         _dehaze_seed(params, dataset, start, extent, gains)
+    start = replace(start, phase_weight=mcfg.phase_weight, phase_g=mcfg.phase_g)
     field = MediumField(mcfg.kind, center, half, mcfg.resolution, sigma_unit=1.0 / extent, init=start,
-                        up=up_direction(dataset), kernel=mcfg.kernel)
+                        up=up_direction(dataset), kernel=mcfg.kernel, veil_ratio=mcfg.veil_ratio == "learn",
+                        phase=mcfg.phase, light=mcfg.light_transmittance)
     model = model_class(params, extent, cfg.learning_rates, field, mcfg, start,
                         reach=farthest_point(dataset, init.means), **extra)
     model.start_gains = gains

@@ -6,6 +6,8 @@ n = ‖y‖∞, contracted y' = y for n ≤ 1 and (2 − 1/n) · y / n beyond, s
 and the grid's outer half holds the far field. Raw channels per grid node, decoded at a point x:
 
     fog:    σ_t(x) = σ_unit · exp(r_0:3 + s_0:3)     one extinction for the direct signal and the back-scatter
+            (``veil_ratio``: σ_D = σ_t and the veil's own σ_B = κ ⊙ σ_D, κ = exp(v) one learned ratio per
+            channel, SPEC §1 revised; κ = 1 is the one-extinction model, the same numbers bit for bit)
     water:  σ_D(x) = σ_unit · exp(r_0:3 + s_0:3),  σ_B(x) = σ_unit · exp(r_3:6 + s_3:6)   (SeaThru: two)
     both:   ρ(x) = sigmoid(r_a:a+3),  S(x) = R(q) diag(exp(l)) R(q)ᵀ    (SGGX, SPD by construction)
 
@@ -25,8 +27,27 @@ Global lighting: ambient radiance L_amb = exp(a), a directional light of radianc
 direction ω_l, and the colour of what lies beyond the far bound, bg = sigmoid(b). In-scattered radiance
 toward the camera (ω_o = −d):
 
-    L_s(x, ω_o) = ρ(x) · (L_amb + E · f_p(ω_l → ω_o | S(x)))
-    f_p(ω_i → ω_o) = D(ω_h) / (4 σ(ω_i)),  σ(ω) = sqrt(ωᵀ S ω),  D(m) = 1 / (π sqrt(det S) (mᵀ S⁻¹ m)²)
+    L_s(x, ω_o) = ρ(x) · (L_amb + E · τ_l(x) · f_p(ω_l → ω_o | S(x)))
+    f_SGGX(ω_i → ω_o) = D(ω_h) / (4 σ(ω_i)),  σ(ω) = sqrt(ωᵀ S ω),  D(m) = 1 / (π sqrt(det S) (mᵀ S⁻¹ m)²)
+
+The phase f_p is f_SGGX (``phase="sggx"``), or the mixture of SPEC §2 revised (``phase="mixture"``)
+
+    f_p = (1 − w) f_SGGX + w f_HG(g),   f_HG = (1 − g²) / (4π (1 + g² − 2 g cos θ)^{3/2}),   cos θ = −ω_i · ω_o
+
+with w = sigmoid(m) and g = 0.95 tanh(γ) two learned global numbers. θ is the scattering angle, between the
+light's direction of travel (−ω_i: ω_i points toward the light) and the direction it leaves toward the
+camera (ω_o): cos θ = (−ω_i) · ω_o, so g > 0 (forward scattering) is bright where the camera looks toward
+the light (ω_o ≈ −ω_i, cos θ ≈ 1). w = 0 is f_SGGX bit for bit.
+
+τ_l is the light's transmittance from x toward it (SPEC §2 revised): 1 (``light="off"``), or with
+``light="height"`` the closed form of the height trend: toward a light of up-component μ = ω_l · up, the
+extinction along x + s ω_l is σ_D(x) e^{−a s} (a = k μ σ_unit per world unit, the field's local value
+held), so over a path of at most L (the scene box's diagonal: the far field is the grid's coarse half)
+
+    τ_l(x) = exp(−σ_D(x) ℓ),   ℓ = ∫_0^L e^{−a s} ds = (1 − e^{−a L}) / a      (ℓ = L at a = 0)
+
+→ σ_D(x) / (k μ) as L grows for an exponential atmosphere (a > 0), σ_D(x) L for a homogeneous one.
+ℓ is one global number (it depends on k, ω_l, up and the box only), the kernels take it as a tensor.
 
 Along a ray o + u·d, with K intervals [t_k, t_k+1] and the field taken at each interval's midpoint
 (exact for a medium that is constant on each interval):
@@ -142,6 +163,26 @@ def sggx_phase(
     return normal_dist / (4.0 * proj_area)
 
 
+HG_G_MAX = 0.95  # |g| of the Henyey–Greenstein lobe stays below this (g = 0.95 tanh of its raw)
+PHASES = ("sggx", "mixture")
+LIGHT_TRANSMITTANCES = ("off", "height")
+
+
+def hg_phase(g: Tensor, cos_theta: Tensor) -> Tensor:  # [...] broadcast -> [...]
+    """Henyey–Greenstein f_HG(θ) = (1 − g²) / (4π (1 + g² − 2 g cos θ)^{3/2}), θ the scattering angle (between
+    the light's direction of travel and the direction it leaves in); integrates to 1 over the sphere."""
+    return (1 - g * g) / (4 * math.pi * (1 + g * g - 2 * g * cos_theta) ** 1.5)
+
+
+def light_path_length(rate: Tensor, length: float) -> Tensor:  # a [1] per world unit, L -> ℓ [1]
+    """ℓ = ∫_0^L e^{−a s} ds = L φ(a L), φ(x) = (1 − e^{−x}) / x (φ(0) = 1, a series below |x| < 1e-4)."""
+    x = rate * length
+    small = x.abs() < 1e-4
+    x_safe = torch.where(small, torch.ones_like(x), x)
+    phi = torch.where(small, 1 - x / 2 + x * x / 6, -torch.expm1(-x_safe) / x_safe)
+    return length * phi
+
+
 @dataclass(frozen=True)
 class MediumPoint:
     """The decoded field at P points."""
@@ -171,6 +212,9 @@ class MediumInit:
     sigma_back: tuple[float, float, float] | None = None  # water only; None: the same as sigma
     sun_dir: tuple[float, float, float] = (0.0, 0.0, 1.0)  # toward the light, world frame
     sun_fraction: float = 0.1  # E starts at this fraction of L_amb
+    veil_ratio: tuple[float, float, float] = (1.0, 1.0, 1.0)  # fog with ``veil_ratio``: κ = σ_B / σ_D at the start
+    phase_weight: float = 0.5  # ``phase="mixture"``: w, the Henyey–Greenstein share, at the start
+    phase_g: float = 0.7  # ... and its asymmetry g
     albedo: float = 0.5
     background: tuple[float, float, float] = (0.5, 0.5, 0.5)
 
@@ -182,9 +226,21 @@ class MediumField:
     """Raw grid plus global lights; tensors live in ``params`` (a ParameterDict the optimiser sees)."""
 
     def __init__(self, kind: str, box_center, box_half, resolution: int, sigma_unit: float, init: MediumInit,
-                 dtype: torch.dtype = torch.float32, up=(0.0, 0.0, 1.0), kernel: str = "torch"):
+                 dtype: torch.dtype = torch.float32, up=(0.0, 0.0, 1.0), kernel: str = "torch",
+                 veil_ratio: bool = False, phase: str = "sggx", light: str = "off"):
         if kind not in MEDIA:
             raise ValueError(f"medium must be one of {MEDIA}, got {kind!r}")
+        if veil_ratio and kind != "fog":
+            raise ValueError("the veil ratio κ is fog's: water learns its back-scatter extinction as a field")
+        if phase not in PHASES:
+            raise ValueError(f"phase must be one of {PHASES}, got {phase!r}")
+        if light not in LIGHT_TRANSMITTANCES:
+            raise ValueError(f"light transmittance must be one of {LIGHT_TRANSMITTANCES}, got {light!r}")
+        if not 0.0 < init.phase_weight < 1.0 or not abs(init.phase_g) < HG_G_MAX:
+            raise ValueError(f"the phase mixture starts with w in (0, 1) and |g| < {HG_G_MAX}, got "
+                             f"{init.phase_weight}, {init.phase_g}")
+        # the options of SPEC §1-2 revised; each off is today's field, its parameters absent
+        self.veil, self.phase, self.light = bool(veil_ratio), phase, light
         if resolution < 2:
             raise ValueError(f"medium grid resolution must be ≥ 2, got {resolution}")
         self.kind = kind
@@ -226,6 +282,13 @@ class MediumField:
             "sun_dir": torch.nn.Parameter(torch.as_tensor(sun, dtype=dtype)),
             "background_logit": torch.nn.Parameter(torch.as_tensor(np.log(bg / (1 - bg)), dtype=dtype)),
         })
+        if self.veil:  # log κ, fog's veil extinction over its direct one per channel (0: κ = 1)
+            ratio = np.clip(np.asarray(init.veil_ratio, np.float64), 1e-3, 1e3)
+            self.params["log_veil_ratio"] = torch.nn.Parameter(torch.as_tensor(np.log(ratio), dtype=dtype))
+        if self.phase == "mixture":  # w = sigmoid(m), g = 0.95 tanh(γ)
+            w, g = float(init.phase_weight), float(init.phase_g)
+            self.params["phase_weight_logit"] = torch.nn.Parameter(torch.tensor([math.log(w / (1 - w))], dtype=dtype))
+            self.params["phase_g_raw"] = torch.nn.Parameter(torch.tensor([math.atanh(g / HG_G_MAX)], dtype=dtype))
 
     # ---- moving and saving ----
     def to(self, device: torch.device | str, dtype: torch.dtype | None = None) -> "MediumField":
@@ -240,12 +303,18 @@ class MediumField:
     def state_dict(self) -> dict:
         return {"params": {k: v.detach().clone() for k, v in self.params.items()},
                 "box_center": self.box_center.clone(), "box_half": self.box_half.clone(), "up": self.up.clone(),
-                "sigma_unit": self.sigma_unit, "kind": self.kind, "resolution": self.resolution}
+                "sigma_unit": self.sigma_unit, "kind": self.kind, "resolution": self.resolution,
+                "veil_ratio": self.veil, "phase": self.phase, "light": self.light}
 
     def load_state_dict(self, state: dict) -> None:
         if state["kind"] != self.kind or int(state["resolution"]) != self.resolution:
             raise ValueError(f"medium state is {state['kind']}/{state['resolution']}³, this field is "
                              f"{self.kind}/{self.resolution}³")
+        # states saved before these options are today's field: no veil ratio, the SGGX phase, no τ_l
+        saved = (bool(state.get("veil_ratio", False)), state.get("phase", "sggx"), state.get("light", "off"))
+        if saved != (self.veil, self.phase, self.light):
+            raise ValueError(f"medium state has (veil ratio, phase, light transmittance) {saved}, this field "
+                             f"{(self.veil, self.phase, self.light)}")
         device = self.params["grid"].device
         for k, v in state["params"].items():
             self.params[k] = torch.nn.Parameter(v.to(device).clone().contiguous())
@@ -272,6 +341,25 @@ class MediumField:
     @property
     def background(self) -> Tensor:  # [3]
         return torch.sigmoid(self.params["background_logit"])
+
+    @property
+    def veil_ratio(self) -> Tensor | None:  # [3] κ = σ_B / σ_D of fog, None without the option
+        return torch.exp(self.params["log_veil_ratio"]) if self.veil else None
+
+    @property
+    def phase_weight(self) -> Tensor | None:  # [1] w of the mixture, None for the SGGX phase alone
+        return torch.sigmoid(self.params["phase_weight_logit"]) if self.phase == "mixture" else None
+
+    @property
+    def phase_g(self) -> Tensor | None:  # [1] g of the mixture's Henyey–Greenstein lobe
+        return HG_G_MAX * torch.tanh(self.params["phase_g_raw"]) if self.phase == "mixture" else None
+
+    def light_path(self) -> Tensor | None:  # [1] ℓ of τ_l = exp(−σ_D ℓ) (module docstring), None without it
+        """ℓ, world units: the height trend's rate along the light a = k μ σ_unit, over the box's diagonal."""
+        if self.light == "off":
+            return None
+        rate = self.params["height_rate"] * (self.sun_direction @ self.up) * self.sigma_unit
+        return light_path_length(rate, 2.0 * float(self.box_half.norm()))
 
     # ---- the field ----
     def native(self) -> bool:
@@ -302,6 +390,8 @@ class MediumField:
         if self.kind == "water":
             sigma_back = self.sigma_unit * torch.exp(raw[:, 3:6] + scale[3:6] + height_term)
             off = 6
+        elif self.veil:
+            sigma_back = sigma_direct * self.veil_ratio  # κ = 1: the same numbers (a product with 1.0)
         else:
             sigma_back = sigma_direct
         return MediumPoint(sigma_direct=sigma_direct, sigma_back=sigma_back,
@@ -309,10 +399,18 @@ class MediumField:
                            sggx_log_scales=raw[:, off + 3:off + 6], sggx_quats=raw[:, off + 6:off + 10])
 
     def inscatter(self, point: MediumPoint, omega_out: Tensor) -> Tensor:  # omega_out [..., 3] -> L_s [..., 3]
-        """L_s = ρ (L_amb + E f_p(ω_l → ω_o | S)); shapes broadcast as in `sggx_phase` (points [P, 1, ·]
+        """L_s = ρ (L_amb + E τ_l f_p(ω_l → ω_o | S)); shapes broadcast as in `sggx_phase` (points [P, 1, ·]
         against view directions [P, V, 3] give every point toward every view)."""
-        phase = sggx_phase(point.sggx_log_scales, point.sggx_quats, self.sun_direction, omega_out)
-        return point.albedo * (self.ambient + self.sun_radiance * phase[..., None])
+        omega_in = self.sun_direction
+        phase = sggx_phase(point.sggx_log_scales, point.sggx_quats, omega_in, omega_out)
+        if self.phase == "mixture":
+            w = self.phase_weight
+            cos_theta = -(omega_out * omega_in).sum(-1)  # light travels along −ω_i, leaves toward ω_o
+            phase = (1 - w) * phase + w * hg_phase(self.phase_g, cos_theta)
+        sun = self.sun_radiance * phase[..., None]
+        if self.light != "off":
+            sun = sun * torch.exp(-point.sigma_direct * self.light_path())
+        return point.albedo * (self.ambient + sun)
 
     def radiance(self, points: Tensor, omega_out: Tensor) -> Tensor:  # [P, 3], [P, V, 3] unit -> [P, V, 3]
         """L_s at each point toward each of its V directions (the points and directions are constants)."""
@@ -345,7 +443,7 @@ class MediumField:
         zeros = t_nodes.new_zeros(num_rays, 1, 3)
         optical_b = torch.cat([zeros, torch.cumsum(sigma_b * delta, dim=1)], dim=1)
         trans_b = torch.exp(-optical_b)
-        if self.kind == "water":
+        if self.kind == "water" or self.veil:
             trans_d = torch.exp(-torch.cat([zeros, torch.cumsum(sigma_d * delta, dim=1)], dim=1))
         else:
             trans_d = trans_b

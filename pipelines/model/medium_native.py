@@ -9,7 +9,8 @@ Three differentiable operations, each the same maths as its twin and tested agai
   (contraction, trilinear gather, decode, SGGX in-scatter) and the cumulative transmittances and in-scatter,
   in one fused pass; the backward recomputes each ray and walks it in reverse. Gradients reach the raw grid,
   the log σ scales, the height rate and the global lights (through ambient, sun radiance and the unit sun
-  direction, which torch computes from their raw parameters).
+  direction, which torch computes from their raw parameters), and where the field has them fog's veil ratio
+  κ, the phase mixture's (w, g) and the light's path length ℓ of τ_l (torch again maps them to their raws).
 - ``radiance(field, points, omega_out)`` = ``MediumField.radiance``: the in-scattered radiance at P points toward
   V directions each (the microflake term), one lookup per point and V phase evaluations.
 - ``trilinear(values, coords)`` = ``medium.trilinear`` with constant coordinates (the per-Gaussian read of the
@@ -56,18 +57,31 @@ def _f32(t: Tensor) -> Tensor:
     return t.detach().to(torch.float32).contiguous()
 
 
+_OFF = torch.zeros(0)  # an option's tensor when the field has it off (the kernels read numel 0 as off)
+
+
 def _field_tensors(field) -> tuple[list[Tensor], tuple[float, bool]]:
     """The field bound once: its tensors in the kernels' order (kFieldTensors in csrc/medium.h: raw grid, log σ
-    scales, height rate, ambient, sun radiance, unit sun direction, box centre, box half size, up), and the
-    constants (sigma_unit, water)."""
+    scales, height rate, ambient, sun radiance, unit sun direction, box centre, box half size, up, then the
+    options' veil ratio κ [3], phase mixture (w, g) [2] and light path ℓ [1], each empty where the option is
+    off), and the constants (sigma_unit, water)."""
     p = field.params
+    phase = _OFF if field.phase_weight is None else torch.cat([field.phase_weight, field.phase_g])
+    light = field.light_path()
     tensors = [p["grid"], p["log_sigma_scale"], p["height_rate"], field.ambient, field.sun_radiance,
-               field.sun_direction, field.box_center, field.box_half, field.up]
+               field.sun_direction, field.box_center, field.box_half, field.up,
+               _OFF if field.veil_ratio is None else field.veil_ratio, phase, _OFF if light is None else light]
     return tensors, (float(field.sigma_unit), field.kind == "water")
 
 
+def _option_grads(grads, tensors) -> list:
+    """The kernels' gradients of the three option tensors, None for those that are off (empty)."""
+    return [g if t.numel() else None for g, t in zip(grads, tensors)]
+
+
 class _Integrate(torch.autograd.Function):
-    # the inputs: constants, origins, dirs, t_nodes, then the field's nine tensors; gradients reach the first six
+    # the inputs: constants, origins, dirs, t_nodes, then the field's twelve tensors; gradients reach the first
+    # six and the three options' (grid, scale, height rate, ambient, sun, sun dir; κ, (w, g), ℓ)
     @staticmethod
     def forward(ctx, constants, origins, dirs, t_nodes, *tensors):
         ctx.field, ctx.constants = [_f32(t) for t in tensors], constants
@@ -84,7 +98,7 @@ class _Integrate(torch.autograd.Function):
 
         grads = load().integrate_backward(ctx.field, *ctx.constants, *ctx.rays, dense(g_trans_d), dense(g_trans_b),
                                           dense(g_scatter), torch.get_num_threads())
-        return (None, None, None, None, *grads, None, None, None)  # grid, scale, height rate, ambient, sun, sun dir
+        return (None, None, None, None, *grads[:6], None, None, None, *_option_grads(grads[6:], ctx.field[9:]))
 
 
 def integrate(field, origins: Tensor, dirs: Tensor, t_nodes: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -96,8 +110,8 @@ def integrate(field, origins: Tensor, dirs: Tensor, t_nodes: Tensor) -> tuple[Te
 
 
 class _Radiance(torch.autograd.Function):
-    # the inputs: constants, points, omega_out, then the field's nine tensors; gradients reach the grid and the
-    # lights (the log σ scales and the height rate do not enter the radiance)
+    # the inputs: constants, points, omega_out, then the field's twelve tensors; gradients as integrate's (the log
+    # σ scales and the height rate enter the radiance only through τ_l, κ never)
     @staticmethod
     def forward(ctx, constants, points, omega_out, *tensors):
         ctx.field, ctx.constants = [_f32(t) for t in tensors], constants
@@ -106,9 +120,11 @@ class _Radiance(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad):
-        g_grid, g_ambient, g_sun, g_dir = load().radiance_backward(
-            ctx.field, *ctx.constants, *ctx.rays, grad.to(torch.float32).contiguous(), torch.get_num_threads())
-        return None, None, None, g_grid, None, None, g_ambient, g_sun, g_dir, None, None, None
+        grads = load().radiance_backward(ctx.field, *ctx.constants, *ctx.rays, grad.to(torch.float32).contiguous(),
+                                         torch.get_num_threads())
+        if not ctx.field[11].numel():  # without τ_l the radiance does not depend on the σ scales or the height rate
+            grads[1] = grads[2] = None
+        return (None, None, None, *grads[:6], None, None, None, *_option_grads(grads[6:], ctx.field[9:]))
 
 
 def radiance(field, points: Tensor, omega_out: Tensor) -> Tensor:

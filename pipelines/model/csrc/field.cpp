@@ -10,7 +10,7 @@ Field make_field(const std::vector<at::Tensor>& tensors, double sigma_unit, bool
   for (int i = 0; i < kNumFieldTensors; ++i) check_f32(tensors[i], kFieldTensors[i]);
   const at::Tensor &grid = tensors[0], &scale = tensors[1], &height_rate = tensors[2], &ambient = tensors[3],
                    &sun = tensors[4], &sun_dir = tensors[5], &center = tensors[6], &half = tensors[7],
-                   &up = tensors[8];
+                   &up = tensors[8], &veil_ratio = tensors[9], &phase = tensors[10], &light_path = tensors[11];
   TORCH_CHECK(grid.dim() == 4, "grid must be [X, Y, Z, C]");
   Field f;
   f.grid = grid.data_ptr<float>();
@@ -34,6 +34,17 @@ Field make_field(const std::vector<at::Tensor>& tensors, double sigma_unit, bool
     f.up[a] = up.data_ptr<float>()[a];
   }
   f.sigma_unit = static_cast<float>(sigma_unit);
+  // the options: an empty tensor is an option that is off
+  f.veil = veil_ratio.numel() > 0;
+  TORCH_CHECK(!f.veil || (veil_ratio.numel() == 3 && !water), "veil_ratio must be empty or 3 values (fog only)");
+  for (int a = 0; a < 3; ++a) f.veil_ratio[a] = f.veil ? veil_ratio.data_ptr<float>()[a] : 1.0f;
+  f.mixture = phase.numel() > 0;
+  TORCH_CHECK(!f.mixture || phase.numel() == 2, "phase must be empty or (w, g)");
+  f.mix_w = f.mixture ? phase.data_ptr<float>()[0] : 0.0f;
+  f.mix_g = f.mixture ? phase.data_ptr<float>()[1] : 0.0f;
+  f.light = light_path.numel() > 0;
+  TORCH_CHECK(!f.light || light_path.numel() == 1, "light_path must be empty or one value");
+  f.light_path = f.light ? light_path.data_ptr<float>()[0] : 0.0f;
   return f;
 }
 

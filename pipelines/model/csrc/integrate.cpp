@@ -23,6 +23,7 @@ std::vector<at::Tensor> integrate_forward(const std::vector<at::Tensor>& field, 
   float* out_d = trans_d.data_ptr<float>();
   float* out_b = trans_b.data_ptr<float>();
   float* out_s = scatter.data_ptr<float>();
+  const bool two = f.two_transmittances();
 
 #pragma omp parallel for schedule(static) num_threads(num_threads) if (rays * nodes >= 2048)
   for (int64_t r = 0; r < rays; ++r) {
@@ -47,7 +48,7 @@ std::vector<at::Tensor> integrate_forward(const std::vector<at::Tensor>& field, 
         ob[a] += s.sigma_b[a] * delta;
         od[a] += s.sigma_d[a] * delta;
         rb[3 * (k + 1) + a] = std::exp(-ob[a]);
-        rd[3 * (k + 1) + a] = water ? std::exp(-od[a]) : rb[3 * (k + 1) + a];
+        rd[3 * (k + 1) + a] = two ? std::exp(-od[a]) : rb[3 * (k + 1) + a];
         rs[3 * (k + 1) + a] = sc[a];
       }
     }
@@ -55,8 +56,9 @@ std::vector<at::Tensor> integrate_forward(const std::vector<at::Tensor>& field, 
   return {trans_d, trans_b, scatter};
 }
 
-// Gradients of the raw grid, the log σ scales, the height rate, the ambient and sun radiance and the unit
-// sun direction, given the gradients of τ_D, τ_B and S at every node.
+// Gradients of the raw grid, the log σ scales, the height rate, the ambient and sun radiance, the unit sun
+// direction and the options' κ [3], (w, g) [2] and ℓ [1] (zeros where off), given the gradients of τ_D, τ_B
+// and S at every node.
 std::vector<at::Tensor> integrate_backward(const std::vector<at::Tensor>& field, double sigma_unit, bool water,
                                            at::Tensor origins, at::Tensor dirs, at::Tensor t_nodes,
                                            at::Tensor g_trans_d, at::Tensor g_trans_b, at::Tensor g_scatter,
@@ -67,6 +69,7 @@ std::vector<at::Tensor> integrate_backward(const std::vector<at::Tensor>& field,
   const int64_t rays = t_nodes.size(0), nodes = t_nodes.size(1), ch = f.channels;
   const int n_sigma = water ? 6 : 3;
   const int off = n_sigma;
+  const bool two = f.two_transmittances();
   const float* po = origins.data_ptr<float>();
   const float* pd = dirs.data_ptr<float>();
   const float* pt = t_nodes.data_ptr<float>();
@@ -75,8 +78,8 @@ std::vector<at::Tensor> integrate_backward(const std::vector<at::Tensor>& field,
   const float* gs_all = g_scatter.data_ptr<float>();
   const bool parallel = rays * nodes >= 2048;
   const int threads = parallel ? static_cast<int>(std::max<int64_t>(num_threads, 1)) : 1;
-  // per thread: the grid's gradient, then 6 scales, height rate, ambient 3, sun 3, sun direction 3
-  constexpr int kGlobals = 16;
+  // per thread: the grid's gradient, then the globals (GlobalSlot)
+  constexpr int kGlobals = kNumGlobals;
   GradParts grid_parts(grid, threads);
   std::vector<std::vector<double>> global_parts(threads, std::vector<double>(kGlobals, 0.0));
 
@@ -119,7 +122,7 @@ std::vector<at::Tensor> integrate_backward(const std::vector<at::Tensor>& field,
           ob[a] += s.sigma_b[a] * delta;
           od[a] += s.sigma_d[a] * delta;
           row_tb[3 * (k + 1) + a] = std::exp(-ob[a]);
-          row_td[3 * (k + 1) + a] = water ? std::exp(-od[a]) : row_tb[3 * (k + 1) + a];
+          row_td[3 * (k + 1) + a] = two ? std::exp(-od[a]) : row_tb[3 * (k + 1) + a];
         }
       }
       // reverse scan: g_inc_k = Σ_{j>k} gS_j; g_σ_j += Δ_j Σ_{k>j} g_O_k with g_O_k = −T_k g_T_k (total)
@@ -128,7 +131,7 @@ std::vector<at::Tensor> integrate_backward(const std::vector<at::Tensor>& field,
       for (int64_t k = kk; k >= 0; --k) {
         for (int a = 0; a < 3; ++a) {
           // node k: its transmittance's total gradient (direct, plus the increment it weights)
-          float g_tb = gb[3 * k + a] + (water ? 0.0f : gd[3 * k + a]);
+          float g_tb = gb[3 * k + a] + (two ? 0.0f : gd[3 * k + a]);
           float g_sigma_b = 0.0f;
           if (k < kk) {
             suffix_s[a] += gs[3 * (k + 1) + a];
@@ -141,12 +144,12 @@ std::vector<at::Tensor> integrate_backward(const std::vector<at::Tensor>& field,
             row_l[3 * k + a] = g_inc * tb * e;  // g_L
             // σ_B,k enters every O_j with j > k
             g_sigma_b += delta * suffix_ob[a];
-            float g_sigma_d = water ? delta * suffix_od[a] : 0.0f;
+            float g_sigma_d = two ? delta * suffix_od[a] : 0.0f;
             row_sb[3 * k + a] = g_sigma_b;
             row_sd[3 * k + a] = g_sigma_d;
           }
           suffix_ob[a] += -row_tb[3 * k + a] * g_tb;
-          if (water) suffix_od[a] += -row_td[3 * k + a] * gd[3 * k + a];
+          if (two) suffix_od[a] += -row_td[3 * k + a] * gd[3 * k + a];
         }
       }
       // per interval: decode and phase backward, scattered into the grid with the trilinear weights
@@ -154,32 +157,23 @@ std::vector<at::Tensor> integrate_backward(const std::vector<at::Tensor>& field,
         const Sample& s = samples[k];
         float g_raw[kMaxChannels] = {0};
         float g_height = 0.0f;
+        float g_l[3], g_sd[3], g_sb[3];
         for (int a = 0; a < 3; ++a) {
-          const float g_l = row_l[3 * k + a];
-          // σ_D (and, for fog, σ_B, the same numbers)
-          const float g_sd = water ? row_sd[3 * k + a] : row_sb[3 * k + a];
-          const float v_sd = g_sd * s.sigma_d[a];
-          g_raw[a] += v_sd;
-          g_glob[a] += v_sd;
-          g_height += v_sd;
-          if (water) {
-            const float v_sb = row_sb[3 * k + a] * s.sigma_b[a];
-            g_raw[3 + a] += v_sb;
-            g_glob[3 + a] += v_sb;
-            g_height += v_sb;
-          }
-          // L = ρ (L_amb + E f_p)
-          const float g_rho = g_l * (f.ambient[a] + f.sun[a] * s.ph.value);
-          g_raw[off + a] += g_rho * s.albedo[a] * (1.0f - s.albedo[a]);
-          g_glob[7 + a] += g_l * s.albedo[a];
-          g_glob[10 + a] += g_l * s.albedo[a] * s.ph.value;
+          g_l[a] = row_l[3 * k + a];
+          // one extinction (fog without κ): σ_B and σ_D are the same numbers, their gradients summed in row_sb
+          g_sd[a] = two ? row_sd[3 * k + a] : row_sb[3 * k + a];
+          g_sb[a] = two ? row_sb[3 * k + a] : 0.0f;
         }
-        const float g_phase = row_l[3 * k] * s.albedo[0] * f.sun[0] + row_l[3 * k + 1] * s.albedo[1] * f.sun[1] +
-                              row_l[3 * k + 2] * s.albedo[2] * f.sun[2];
-        float g_omega_in[3] = {0, 0, 0};
-        phase_backward(s.ph, s.raw + off + 6, f.sun_dir, g_phase, g_raw + off + 3, g_raw + off + 6, g_omega_in);
-        for (int a = 0; a < 3; ++a) g_glob[13 + a] += g_omega_in[a];
-        if (!s.clamped) g_glob[6] += g_height * (-s.height);
+        // L = ρ (L_amb + E τ_l f_p); τ_l's share of σ_D's gradient lands in g_sd
+        inscatter_backward(f, s, s.sc, omega_out, g_l, off, g_raw, g_glob.data(), g_sd);
+        if (f.veil) {  // σ_B = κ σ_D
+          for (int a = 0; a < 3; ++a) {
+            g_glob[kGVeil + a] += g_sb[a] * s.sigma_d[a];
+            g_sd[a] += g_sb[a] * f.veil_ratio[a];
+          }
+        }
+        sigma_backward(f, s, g_sd, g_sb, g_raw, g_glob.data(), g_height);
+        if (!s.clamped) g_glob[kGHeight] += g_height * (-s.height);
         for (int c = 0; c < 8; ++c) {
           float* row = g_grid + s.c.index[c] * ch;
           const float w = s.c.weight[c];
@@ -192,15 +186,5 @@ std::vector<at::Tensor> integrate_backward(const std::vector<at::Tensor>& field,
   double glob[kGlobals] = {0};
   for (int tid = 0; tid < threads; ++tid)
     for (int j = 0; j < kGlobals; ++j) glob[j] += global_parts[tid][j];
-  auto opts = grid.options();
-  auto g_scale = at::empty({n_sigma}, opts);
-  for (int a = 0; a < n_sigma; ++a) g_scale.data_ptr<float>()[a] = static_cast<float>(glob[a]);
-  auto g_height = at::full({1}, static_cast<float>(glob[6]), opts);
-  auto g_ambient = at::empty({3}, opts), g_sun = at::empty({3}, opts), g_dir = at::empty({3}, opts);
-  for (int a = 0; a < 3; ++a) {
-    g_ambient.data_ptr<float>()[a] = static_cast<float>(glob[7 + a]);
-    g_sun.data_ptr<float>()[a] = static_cast<float>(glob[10 + a]);
-    g_dir.data_ptr<float>()[a] = static_cast<float>(glob[13 + a]);
-  }
-  return {g_grid, g_scale, g_height, g_ambient, g_sun, g_dir};
+  return global_gradients(grid.options(), g_grid, glob, n_sigma);
 }

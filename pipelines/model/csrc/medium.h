@@ -25,7 +25,10 @@
 //
 // The field is bound once: the integrate and radiance stages take its tensors as one list, in the order of
 // kFieldTensors below (medium_native.py builds it), plus sigma_unit and water; make_field checks them and
-// reads them into a Field.
+// reads them into a Field. The last three are the options of SPEC §1-2 revised, each an empty tensor where
+// the field has the option off: fog's veil ratio κ (σ_B = κ σ_D), the phase mixture's (w, g)
+// (f_p = (1 − w) f_SGGX + w f_HG(g), cos θ = −ω_i·ω_o) and the light's path length ℓ (τ_l = exp(−σ_D ℓ)).
+// With every option off each stage computes the very expressions it computed before they existed.
 //
 // Float32 throughout, as the twin in float32; sums over a ray are sequential like torch.cumsum. Compiled with
 // the rasterizer's flags (-O3 -fopenmp -ffp-contract=off, -march where the CPU has it).
@@ -56,10 +59,23 @@ constexpr float kHeightLogMax = 8.0f;  // medium.HEIGHT_LOG_MAX
 
 // The field's tensors, in the order of the list the integrate and radiance stages take (medium_native.py's
 // _field_tensors builds it): raw grid [X, Y, Z, C], log σ scales, height rate, ambient, sun radiance, unit sun
-// direction, box centre, box half size, up.
-constexpr const char* kFieldTensors[] = {"grid", "scale", "height_rate", "ambient", "sun",
-                                         "sun_dir", "center", "half", "up"};
-constexpr int kNumFieldTensors = 9;
+// direction, box centre, box half size, up; veil ratio [3], phase mixture (w, g) [2], light path [1] (or empty).
+constexpr const char* kFieldTensors[] = {"grid", "scale",  "height_rate", "ambient", "sun",   "sun_dir",
+                                         "center", "half", "up", "veil_ratio", "phase", "light_path"};
+constexpr int kNumFieldTensors = 12;
+
+// Where each global's gradient sits in the stages' per-thread sums (and the order they return them in).
+enum GlobalSlot : int {
+  kGScale = 0,       // 6 log σ scales (fog uses 3)
+  kGHeight = 6,      // height rate
+  kGAmbient = 7,     // 3
+  kGSun = 10,        // 3
+  kGSunDir = 13,     // 3
+  kGVeil = 16,       // 3, κ
+  kGPhase = 19,      // 2, (w, g)
+  kGLight = 21,      // 1, ℓ
+  kNumGlobals = 22,
+};
 
 inline void check_f32(const at::Tensor& t, const char* name) {
   TORCH_CHECK(t.device().is_cpu(), name, " must be a CPU tensor");
@@ -118,6 +134,13 @@ struct Field {
   float ambient[3], sun[3], sun_dir[3];
   float center[3], half[3], up[3];
   float sigma_unit;
+  bool veil;  // fog: σ_B = κ σ_D
+  float veil_ratio[3];
+  bool mixture;  // f_p = (1 − w) f_SGGX + w f_HG(g)
+  float mix_w, mix_g;
+  bool light;  // E τ_l, τ_l = exp(−σ_D ℓ)
+  float light_path;
+  bool two_transmittances() const { return water || veil; }  // τ_D and τ_B differ
 };
 
 // Where a world point sits in the grid, and its height term −k h (with whether the clamp held it).
@@ -252,6 +275,45 @@ inline void phase_backward(const Phase& ph, const float* quat, const float* omeg
   }
 }
 
+// The phase f_p(ω_l → ω_o) of the field: SGGX, or its mixture with Henyey–Greenstein (medium.inscatter).
+struct Scatter {
+  Phase ph;          // the SGGX part
+  float cos, u, hg;  // cos θ = −ω_i·ω_o, u = 1 + g² − 2 g cos θ, f_HG (mixture only)
+  float value;       // f_p
+};
+
+inline void scatter_forward(const Field& f, const float* log_scales, const float* quat, const float* omega_out,
+                            Scatter& sc) {
+  phase_forward(log_scales, quat, f.sun_dir, omega_out, sc.ph);
+  sc.value = sc.ph.value;
+  if (f.mixture) {
+    const float g = f.mix_g, w = f.mix_w;
+    sc.cos = -dot3(omega_out, f.sun_dir);  // the light travels along −ω_i and leaves toward ω_o
+    sc.u = 1.0f + g * g - 2.0f * g * sc.cos;
+    sc.hg = (1.0f - g * g) / (4.0f * kPi * (sc.u * std::sqrt(sc.u)));
+    sc.value = (1.0f - w) * sc.ph.value + w * sc.hg;
+  }
+}
+
+// Adds the gradients of g · f_p to g_log_scales [3], g_quat [4], g_omega_in [3] and g_phase [2] (w, g).
+inline void scatter_backward(const Field& f, const Scatter& sc, const float* quat, const float* omega_out, float g,
+                             float* g_log_scales, float* g_quat, float* g_omega_in, double* g_phase) {
+  float g_sggx = g;
+  if (f.mixture) {
+    const float w = f.mix_w, gg = f.mix_g;
+    g_sggx = g * (1.0f - w);
+    g_phase[0] += g * (sc.hg - sc.ph.value);
+    const float g_hg = g * w;
+    const float u15 = sc.u * std::sqrt(sc.u), u25 = u15 * sc.u;
+    // f_HG = (1 − g²) / (4π u^{3/2}), u = 1 + g² − 2 g c
+    const float d_g = (-2.0f * gg / u15 - 3.0f * (1.0f - gg * gg) * (gg - sc.cos) / u25) / (4.0f * kPi);
+    const float d_cos = 3.0f * gg * (1.0f - gg * gg) / (4.0f * kPi * u25);
+    g_phase[1] += g_hg * d_g;
+    for (int a = 0; a < 3; ++a) g_omega_in[a] += -g_hg * d_cos * omega_out[a];  // c = −ω_i·ω_o
+  }
+  phase_backward(sc.ph, quat, f.sun_dir, g_sggx, g_log_scales, g_quat, g_omega_in);
+}
+
 constexpr int kMaxChannels = 16;
 
 // One interval's field: the raw channels gathered, decoded, and the in-scattered radiance toward ω_o.
@@ -261,8 +323,52 @@ struct Sample {
   float height_term, height;
   bool clamped;
   float sigma_d[3], sigma_b[3], albedo[3], radiance[3];
-  Phase ph;
+  float light[3];  // τ_l (1 without the option)
+  Scatter sc;
 };
+
+// L_s = ρ (L_amb + E τ_l f_p) of a sample toward the direction its Scatter was evaluated for.
+inline void inscatter_forward(const Field& f, const Sample& s, const Scatter& sc, float* radiance) {
+  for (int a = 0; a < 3; ++a) {
+    float sun = f.sun[a] * sc.value;
+    if (f.light) sun = sun * s.light[a];
+    radiance[a] = s.albedo[a] * (f.ambient[a] + sun);
+  }
+}
+
+// The adjoint of inscatter_forward given g_l [3]: adds to the raw albedo and SGGX channels (g_raw, whose σ
+// channels are left to the caller), to the globals (g_glob, GlobalSlot) and, with τ_l, to g_sigma_d [3] (the
+// direct extinction's gradient through τ_l, for the caller's decode adjoint).
+inline void inscatter_backward(const Field& f, const Sample& s, const Scatter& sc, const float* omega_out,
+                               const float* g_l, int off, float* g_raw, double* g_glob, float* g_sigma_d) {
+  float g_phase = 0.0f;
+  for (int a = 0; a < 3; ++a) {
+    const float tl = f.light ? s.light[a] : 1.0f;
+    float sun = f.sun[a] * sc.value;
+    if (f.light) sun = sun * tl;
+    const float g_rho = g_l[a] * (f.ambient[a] + sun);
+    g_raw[off + a] += g_rho * s.albedo[a] * (1.0f - s.albedo[a]);
+    g_glob[kGAmbient + a] += g_l[a] * s.albedo[a];
+    if (f.light) {
+      g_glob[kGSun + a] += g_l[a] * s.albedo[a] * sc.value * tl;
+      const float g_tl = g_l[a] * s.albedo[a] * f.sun[a] * sc.value;
+      // τ_l = exp(−σ_D ℓ)
+      g_sigma_d[a] += -g_tl * tl * f.light_path;
+      g_glob[kGLight] += -g_tl * tl * s.sigma_d[a];
+    } else {
+      g_glob[kGSun + a] += g_l[a] * s.albedo[a] * sc.value;
+    }
+  }
+  if (f.light) {
+    for (int a = 0; a < 3; ++a) g_phase += g_l[a] * s.albedo[a] * f.sun[a] * s.light[a];
+  } else {
+    g_phase = g_l[0] * s.albedo[0] * f.sun[0] + g_l[1] * s.albedo[1] * f.sun[1] + g_l[2] * s.albedo[2] * f.sun[2];
+  }
+  float g_omega_in[3] = {0, 0, 0};
+  scatter_backward(f, sc, s.raw + off + 6, omega_out, g_phase, g_raw + off + 3, g_raw + off + 6, g_omega_in,
+                   g_glob + kGPhase);
+  for (int a = 0; a < 3; ++a) g_glob[kGSunDir + a] += g_omega_in[a];
+}
 
 
 inline void sample_forward(const Field& f, const float* p, const float* omega_out, Sample& s) {
@@ -279,12 +385,33 @@ inline void sample_forward(const Field& f, const float* p, const float* omega_ou
   if (f.water) {
     for (int a = 0; a < 3; ++a) s.sigma_b[a] = f.sigma_unit * std::exp(s.raw[3 + a] + f.scale[3 + a] + s.height_term);
     off = 6;
+  } else if (f.veil) {
+    for (int a = 0; a < 3; ++a) s.sigma_b[a] = s.sigma_d[a] * f.veil_ratio[a];
   } else {
     for (int a = 0; a < 3; ++a) s.sigma_b[a] = s.sigma_d[a];
   }
   for (int a = 0; a < 3; ++a) s.albedo[a] = 1.0f / (1.0f + std::exp(-s.raw[off + a]));
-  phase_forward(s.raw + off + 3, s.raw + off + 6, f.sun_dir, omega_out, s.ph);
-  for (int a = 0; a < 3; ++a) s.radiance[a] = s.albedo[a] * (f.ambient[a] + f.sun[a] * s.ph.value);
+  for (int a = 0; a < 3; ++a) s.light[a] = f.light ? std::exp(-s.sigma_d[a] * f.light_path) : 1.0f;
+  scatter_forward(f, s.raw + off + 3, s.raw + off + 6, omega_out, s.sc);
+  inscatter_forward(f, s, s.sc, s.radiance);
+}
+
+// The adjoint of the decode's exponentials: a gradient of σ_D (and σ_B) at a sample into the raw σ channels,
+// the log σ scales and the height term's sum (each σ = σ_unit exp(raw + scale + h_term): dσ/d· = σ).
+inline void sigma_backward(const Field& f, const Sample& s, const float* g_sd, const float* g_sb, float* g_raw,
+                           double* g_glob, float& g_height) {
+  for (int a = 0; a < 3; ++a) {
+    const float v_sd = g_sd[a] * s.sigma_d[a];
+    g_raw[a] += v_sd;
+    g_glob[kGScale + a] += v_sd;
+    g_height += v_sd;
+    if (f.water) {
+      const float v_sb = g_sb[a] * s.sigma_b[a];
+      g_raw[3 + a] += v_sb;
+      g_glob[kGScale + 3 + a] += v_sb;
+      g_height += v_sb;
+    }
+  }
 }
 
 // The Field of the bound tensors (kFieldTensors, each CPU float32 contiguous), checked (field.cpp).
@@ -316,6 +443,19 @@ class GradParts {
   int64_t size_;
   std::vector<std::vector<float>> extra_;
 };
+
+// The stages' returned gradients: the grid's, then the globals summed in GlobalSlot order as float32 tensors
+// (log σ scales [n_sigma], height rate [1], ambient, sun, sun direction [3] each, κ [3], (w, g) [2], ℓ [1]).
+inline std::vector<at::Tensor> global_gradients(const at::TensorOptions& opts, const at::Tensor& g_grid,
+                                                const double* glob, int n_sigma) {
+  auto vec = [&](int slot, int count) {
+    auto t = at::empty({count}, opts);
+    for (int a = 0; a < count; ++a) t.data_ptr<float>()[a] = static_cast<float>(glob[slot + a]);
+    return t;
+  };
+  return {g_grid,          vec(kGScale, n_sigma), vec(kGHeight, 1), vec(kGAmbient, 3), vec(kGSun, 3),
+          vec(kGSunDir, 3), vec(kGVeil, 3),        vec(kGPhase, 2),  vec(kGLight, 1)};
+}
 
 }  // namespace sm
 

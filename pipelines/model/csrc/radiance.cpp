@@ -4,7 +4,7 @@
 
 using namespace sm;
 
-// In-scattered radiance L_s(x, ω_o) = ρ (L_amb + E f_p(ω_l → ω_o | S)) at P points toward V directions each
+// In-scattered radiance L_s(x, ω_o) = ρ (L_amb + E τ_l f_p(ω_l → ω_o | S)) at P points toward V directions each
 // (MediumField.inscatter after query; the microflake term's P × V evaluations): [P, 3], [P, V, 3] -> [P, V, 3].
 at::Tensor radiance_forward(const std::vector<at::Tensor>& field, double sigma_unit, bool water, at::Tensor points,
                             at::Tensor omega_out, int64_t num_threads) {
@@ -24,16 +24,17 @@ at::Tensor radiance_forward(const std::vector<at::Tensor>& field, double sigma_u
     sample_forward(f, pp + 3 * i, pw + 3 * i * views, s);  // view 0 (the others below)
     const int off = water ? 6 : 3;
     for (int64_t v = 0; v < views; ++v) {
-      Phase ph;
-      phase_forward(s.raw + off + 3, s.raw + off + 6, f.sun_dir, pw + 3 * (i * views + v), ph);
-      for (int a = 0; a < 3; ++a) po[3 * (i * views + v) + a] = s.albedo[a] * (f.ambient[a] + f.sun[a] * ph.value);
+      Scatter sc;
+      scatter_forward(f, s.raw + off + 3, s.raw + off + 6, pw + 3 * (i * views + v), sc);
+      inscatter_forward(f, s, sc, po + 3 * (i * views + v));
     }
   }
   return out;
 }
 
-// Gradients of the raw grid, ambient, sun radiance and unit sun direction (the log σ scales and the height
-// rate do not enter the radiance) given that of radiance_forward's output.
+// Gradients of radiance_forward's output, in integrate_backward's order: the raw grid, the log σ scales and the
+// height rate (through τ_l only: zeros without it), ambient, sun radiance, unit sun direction, κ (never enters:
+// zeros), (w, g) and ℓ.
 std::vector<at::Tensor> radiance_backward(const std::vector<at::Tensor>& field, double sigma_unit, bool water,
                                           at::Tensor points, at::Tensor omega_out, at::Tensor g_out,
                                           int64_t num_threads) {
@@ -46,11 +47,12 @@ std::vector<at::Tensor> radiance_backward(const std::vector<at::Tensor>& field, 
   const bool parallel = n * views >= 4096;
   const int threads = parallel ? static_cast<int>(std::max<int64_t>(num_threads, 1)) : 1;
   GradParts grid_parts(grid, threads);
-  std::vector<std::vector<double>> global_parts(threads, std::vector<double>(9, 0.0));  // ambient, sun, dir
+  std::vector<std::vector<double>> global_parts(threads, std::vector<double>(kNumGlobals, 0.0));
   const float* pp = points.data_ptr<float>();
   const float* pw = omega_out.data_ptr<float>();
   const float* pg = g_out.data_ptr<float>();
   const int off = water ? 6 : 3;
+  const int n_sigma = water ? 6 : 3;
 #pragma omp parallel num_threads(threads) if (parallel)
   {
     const int tid = omp_get_thread_num();
@@ -61,21 +63,18 @@ std::vector<at::Tensor> radiance_backward(const std::vector<at::Tensor>& field, 
       Sample s;
       sample_forward(f, pp + 3 * i, pw + 3 * i * views, s);
       float g_raw[kMaxChannels] = {0};
+      float g_sd[3] = {0, 0, 0};
       for (int64_t v = 0; v < views; ++v) {
-        Phase ph;
-        phase_forward(s.raw + off + 3, s.raw + off + 6, f.sun_dir, pw + 3 * (i * views + v), ph);
-        const float* g = pg + 3 * (i * views + v);
-        float g_phase = 0.0f;
-        for (int a = 0; a < 3; ++a) {
-          const float g_rho = g[a] * (f.ambient[a] + f.sun[a] * ph.value);
-          g_raw[off + a] += g_rho * s.albedo[a] * (1.0f - s.albedo[a]);
-          g_glob[a] += g[a] * s.albedo[a];
-          g_glob[3 + a] += g[a] * s.albedo[a] * ph.value;
-          g_phase += g[a] * s.albedo[a] * f.sun[a];
-        }
-        float g_omega_in[3] = {0, 0, 0};
-        phase_backward(ph, s.raw + off + 6, f.sun_dir, g_phase, g_raw + off + 3, g_raw + off + 6, g_omega_in);
-        for (int a = 0; a < 3; ++a) g_glob[6 + a] += g_omega_in[a];
+        Scatter sc;
+        const float* omega = pw + 3 * (i * views + v);
+        scatter_forward(f, s.raw + off + 3, s.raw + off + 6, omega, sc);
+        inscatter_backward(f, s, sc, omega, pg + 3 * (i * views + v), off, g_raw, g_glob.data(), g_sd);
+      }
+      if (f.light) {  // σ_D enters through τ_l alone
+        const float g_sb[3] = {0, 0, 0};
+        float g_height = 0.0f;
+        sigma_backward(f, s, g_sd, g_sb, g_raw, g_glob.data(), g_height);
+        if (!s.clamped) g_glob[kGHeight] += g_height * (-s.height);
       }
       for (int c = 0; c < 8; ++c) {
         float* row = g_grid + s.c.index[c] * ch;
@@ -85,15 +84,8 @@ std::vector<at::Tensor> radiance_backward(const std::vector<at::Tensor>& field, 
     }
   }
   auto g_grid = grid_parts.finish();
-  double glob[9] = {0};
+  double glob[kNumGlobals] = {0};
   for (const auto& part : global_parts)
-    for (int j = 0; j < 9; ++j) glob[j] += part[j];
-  auto opts = grid.options();
-  auto g_ambient = at::empty({3}, opts), g_sun = at::empty({3}, opts), g_dir = at::empty({3}, opts);
-  for (int a = 0; a < 3; ++a) {
-    g_ambient.data_ptr<float>()[a] = static_cast<float>(glob[a]);
-    g_sun.data_ptr<float>()[a] = static_cast<float>(glob[3 + a]);
-    g_dir.data_ptr<float>()[a] = static_cast<float>(glob[6 + a]);
-  }
-  return {g_grid, g_ambient, g_sun, g_dir};
+    for (int j = 0; j < kNumGlobals; ++j) glob[j] += part[j];
+  return global_gradients(grid.options(), g_grid, glob, n_sigma);
 }
