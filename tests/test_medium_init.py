@@ -159,3 +159,34 @@ def test_up_is_what_level_cameras_agree_on_whatever_their_pitch():
     straight = [pitched[5]] * 4  # one pose: its x axis leaves a plane; the mean image-up within it
     up = up_direction(dataset_of(straight))
     assert abs(up @ pitched[5].R[0]) < 1e-9 and up @ tilt > 0.9 * np.linalg.norm(tilt)
+
+
+def test_the_two_extinction_fit_reads_a_fog_veils_own_rate():
+    """`--veil-ratio learn` (SPEC §1 revised): fog observations whose veil grows twice as fast as the direct
+    signal decays give κ = σ_B / σ_D near 2 in the two-extinction fit, one extinction gives 1."""
+    from pipelines.model.medium_init import fit_water_from_tracks
+
+    rng = np.random.default_rng(0)
+    n_tracks, views = 300, 6
+    clean = rng.uniform(0.05, 0.6, (n_tracks, 3))
+    track = np.repeat(np.arange(n_tracks), views)
+    distance = rng.uniform(2.0, 12.0, len(track))
+    sigmas = np.geomspace(1e-3, 3.0, 60)
+    for ratio in (2.0, 1.0):
+        sigma_d = np.array([0.05, 0.06, 0.08])
+        t_d, t_b = np.exp(-distance[:, None] * sigma_d), np.exp(-distance[:, None] * ratio * sigma_d)
+        colour = clean[track] * t_d + 0.8 * (1 - t_b) + rng.normal(0, 0.002, (len(track), 3))
+        fit = fit_water_from_tracks(distance, colour, track, sigmas)
+        assert fit.sigma_back / fit.sigma_direct == pytest.approx(np.full(3, ratio), rel=0.25), ratio
+
+
+def test_the_veil_ratio_starts_at_one_in_a_one_extinction_fog(homogeneous_fog: Path):
+    """synth's fog is Koschmieder's, one extinction for the signal and the veil: the fit says κ = 1 and σ as the
+    one-extinction start does; without the option κ is exactly 1 and the start is today's."""
+    dataset = load_dataset(homogeneous_fog)
+    start = initial_medium(dataset, HybridOptions(kind="fog", init="tracks", veil_ratio="learn"))
+    assert start.sigma_back is None  # fog keeps one field; the veil's extinction is κ σ_D
+    assert np.asarray(start.veil_ratio) == pytest.approx(np.ones(3), rel=0.15)
+    assert np.asarray(start.sigma) == pytest.approx(np.full(3, 0.1), rel=0.2)
+    today = initial_medium(dataset, HybridOptions(kind="fog", init="tracks"))
+    assert today.veil_ratio == (1.0, 1.0, 1.0)

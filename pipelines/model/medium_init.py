@@ -10,7 +10,10 @@ sweep: 0.36 against a true 0.72-0.80 in the lightest fog). Where the fitted medi
 the tracks' colour change to be there at all, σ starts near zero; where it is too thin to say what its
 airlight is, A comes from haze-lines. Water takes the same fit, one extinction for SeaThru's β_D and β_B
 and the veil as A (``water_tracks`` fits the two apart instead); scenes with fewer than MIN_FIT_TRACKS
-multi-view tracks start as with ``init="hazelines"``.
+multi-view tracks start as with ``init="hazelines"``. Fog with the veil ratio (``veil_ratio="learn"``, SPEC
+§1 revised) takes the two-extinction fit too: the veil's growth with distance, 1 − e^{−σ_B d}, is fitted apart
+from the direct signal's decay e^{−σ_D d}, and κ starts at σ_B / σ_D (1 where the fit prefers one extinction
+or finds no medium).
 
 ``init="hazelines"`` (and the fallback of "tracks"): for ``init_views`` training views spread evenly over
 the split (shrunk to at most 320 pixels wide):
@@ -378,7 +381,9 @@ def initial_medium(dataset, cfg, gains: dict[int, np.ndarray] | None = None) -> 
     airlight = np.median(np.array([estimate_airlight(im, medium=cfg.kind) for im, _ in shrunk.values()]), axis=0)
     airlight = np.clip(airlight, 0.01, 1.0)
     sigma, source = None, "haze-lines"
-    water_tracks = cfg.kind == "water" and getattr(cfg, "water_tracks", False)
+    # the two-extinction fit: water with --medium-water-tracks, fog with the veil ratio κ = σ_B / σ_D
+    fog_ratio = cfg.kind == "fog" and getattr(cfg, "veil_ratio", "off") == "learn"
+    water_tracks = (cfg.kind == "water" and getattr(cfg, "water_tracks", False)) or fog_ratio
     # water without the two-extinction fit: the same one-extinction fit as fog (β_B = β_D, the veil as its
     # airlight), which on the sweep's water gives β_D within 16 % where haze-lines gives half of it
     if cfg.init == "tracks" and cfg.kind in ("fog", "water") and not water_tracks:
@@ -411,12 +416,18 @@ def initial_medium(dataset, cfg, gains: dict[int, np.ndarray] | None = None) -> 
     sigma = np.clip(sigma, 1e-3 / extent, 10.0 / extent)
     if cfg.kind == "water" and sigma_back is None:
         sigma_back = sigma
+    veil_ratio = (1.0, 1.0, 1.0)
+    if fog_ratio and sigma_back is not None:  # fog keeps one field: σ_B enters as the ratio κ
+        veil_ratio = tuple(float(r) for r in np.asarray(sigma_back) / sigma)
+        info(f"train: the veil's extinction starts at κ = {np.array2string(np.asarray(veil_ratio), precision=3)} "
+             "times the direct one")
     info(f"train: medium initialised from {source} on {len(picks)} views: airlight "
          f"{np.array2string(airlight, precision=3)}, extinction {np.array2string(sigma, precision=4)} per unit"
          + (f" (back-scatter {np.array2string(np.asarray(sigma_back), precision=4)})" if cfg.kind == "water" else ""))
     return MediumInit(airlight=tuple(float(a) for a in airlight), sigma=tuple(float(s) for s in sigma),
                       sigma_back=tuple(float(s) for s in sigma_back) if cfg.kind == "water" else None,
-                      sun_dir=up, background=tuple(float(a) for a in np.clip(airlight, 0.01, 0.99)))
+                      sun_dir=up, background=tuple(float(a) for a in np.clip(airlight, 0.01, 0.99)),
+                      veil_ratio=veil_ratio)
 
 
 def track_least_squares(track: np.ndarray, t: np.ndarray, y: np.ndarray, floor: float = 1e-12) -> np.ndarray:
@@ -447,7 +458,9 @@ def dehazed_track_colours(dataset, start: MediumInit, gains: dict[int, np.ndarra
     keep = counts[track] >= 2
     dist, colour, track = dist[keep], colour[keep], track[keep]
     sigma_d = np.asarray(start.sigma, np.float64)
-    sigma_b = np.asarray(start.sigma_back if start.sigma_back is not None else start.sigma, np.float64)
+    # fog's veil extinction is κ σ_D (κ = 1 without the veil ratio: σ itself)
+    sigma_b = (np.asarray(start.sigma_back, np.float64) if start.sigma_back is not None
+               else sigma_d * np.asarray(start.veil_ratio, np.float64))
     airlight = np.asarray(start.airlight, np.float64)
     t_d = np.exp(-dist[:, None] * sigma_d)  # [N, 3]
     veil = airlight * (1 - np.exp(-dist[:, None] * sigma_b))
