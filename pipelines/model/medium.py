@@ -21,7 +21,10 @@ A second global number, the height rate k, multiplies every extinction by e^{−
 box centre along the cameras' up axis (per scene extent): fog thins with height (an exponential
 atmosphere), so rays to the sky cross less of it than rays along the ground, and the grid, whose far
 field is coarse and learns slowly, cannot make that difference in time on its own. k starts at 0 (no
-trend) and learns with the log-scales; water finds its own (usually near 0).
+trend) and, where the model asks for it (hybrid's ``--medium-height-trend``; off by default, so k stays
+exactly 0), learns with the log-scales; water finds its own (usually near 0). k is per scene extent: at
+the log-scales' Adam rate (1e-2 decayed to 1e-3) it moves at most ~2 extents⁻¹ in a 500-step run, a
+world rate of 2 / extent.
 
 Global lighting: ambient radiance L_amb = exp(a), a directional light of radiance E = exp(e) from the unit
 direction ω_l, and the colour of what lies beyond the far bound, bg = sigmoid(b). In-scattered radiance
