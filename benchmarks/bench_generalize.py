@@ -262,6 +262,34 @@ def clean_workspace(scene: Path, work: Path) -> Path:
     return clean
 
 
+def medium_against_truth(learned: dict, scene: Path) -> dict[str, object]:
+    """What the run's medium.json says against the scene's truth (gt/medium.json and the synth settings in
+    metadata.json): the sun's direction (degrees off), the phase's g, the airlight, the mean extinction of the
+    direct signal and the height falloff (per world unit; the truth's is 1 / the fog's scale height)."""
+    import math
+
+    truth = json.loads((scene / "gt" / "medium.json").read_text()) if (scene / "gt" / "medium.json").exists() else {}
+    config = json.loads((scene / "metadata.json").read_text()).get("config", {})
+    out: dict[str, object] = {}
+    sun_true = (truth.get("lights") or {}).get("sun_dir") or truth.get("sun_dir") or config.get("sun_dir")
+    sun = learned.get("sun_direction")
+    if sun and sun_true:
+        dot = sum(a * b for a, b in zip(sun, sun_true)) / (math.dist(sun, [0, 0, 0]) * math.dist(sun_true, [0, 0, 0]))
+        out["sun_dir_err_deg"] = round(math.degrees(math.acos(max(-1.0, min(1.0, dot)))), 1)
+    phase = learned.get("phase") or {}
+    out["phase"] = {"kind": phase.get("kind"), "weight": phase.get("weight"), "g": phase.get("g"),
+                    "g_true": truth.get("hg_g")}
+    out["airlight"] = learned.get("airlight")
+    out["airlight_true"] = truth.get("airlight") or truth.get("veil")
+    out["sigma"] = learned.get("mean_sigma_direct")
+    out["sigma_true"] = next((truth[k] for k in ("beta_d", "sigma", "density") if truth.get(k) is not None), None)
+    out["veil_ratio"] = learned.get("veil_ratio")
+    out["height_rate"] = learned.get("height_rate")
+    scale = truth.get("height_scale")
+    out["height_rate_true"] = (0.0 if not scale or scale >= 1000 else round(1.0 / scale, 4)) if "density" in truth else None
+    return out
+
+
 def train_and_score(scene: Path, work: Path, kind: str, model: str, steps: int, seed: int, extra: list[str],
                     reuse: bool, run: str | None = None) -> dict[str, object]:
     medium = [] if model in ("3dgs", "nerf") else ["--medium", "water" if kind == "water" else "fog"]
@@ -273,7 +301,9 @@ def train_and_score(scene: Path, work: Path, kind: str, model: str, steps: int, 
     _cli("eval", str(work), "--run", run, "--gt", str(scene / "gt"), "--no-lpips", "--force")
     metrics = json.loads((work / "eval" / run / "metrics.json").read_text())
     manifest = json.loads((work / "train" / run / "manifest.json").read_text())
-    return {"test_psnr": metrics.get("psnr"), "clean_surfaces": metrics.get("gt_clean_psnr_surfaces"),
+    learned = work / "train" / run / "medium.json"
+    medium = medium_against_truth(json.loads(learned.read_text()), scene) if learned.exists() else None
+    return {"medium": medium, "test_psnr": metrics.get("psnr"), "clean_surfaces": metrics.get("gt_clean_psnr_surfaces"),
             "clean_seen": metrics.get("gt_clean_psnr_seen"), "clean": metrics.get("gt_clean_psnr"), "absrel": metrics.get("gt_depth_absrel"),
             "airlight_err": metrics.get("airlight_err"),
             "airlight_err_effective": metrics.get("airlight_err_effective"), "oracle_surfaces": metrics.get("gt_oracle_psnr_surfaces"),
@@ -284,7 +314,12 @@ def train_and_score(scene: Path, work: Path, kind: str, model: str, steps: int, 
 
 
 def _round(value):
-    """Four decimals, or four significant digits below 0.01 (the variances are of order 1e-4)."""
+    """Four decimals, or four significant digits below 0.01 (the variances are of order 1e-4); lists and dicts
+    element by element."""
+    if isinstance(value, list):
+        return [_round(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _round(v) for k, v in value.items()}
     if not isinstance(value, float):
         return value
     return round(value, 4) if abs(value) >= 0.01 or value == 0 else float(f"{value:.4g}")

@@ -13,7 +13,7 @@ import pytest
 from click.testing import CliRunner
 
 from .conftest import assert_clean_failure
-from .test_train import BACKEND
+from .test_train import BACKEND, REPO
 
 W, H = 64, 48
 STEPS = 30
@@ -376,3 +376,28 @@ def test_generalize_judges_each_family_on_its_own_and_the_seen_surfaces_against_
     assert out["ceiling_gap_seen_median"] == 2.75 and out["goals"]["seen_within_2db_of_ceiling"] is False
     assert out["clean_gain_worst"] == 3.0 and out["goals"]["median_gain_5db"] is True
     assert out["goals"]["test_psnr_within_0.3"] is False  # mi-fog-light lost 0.5 dB on the photos
+
+
+def test_generalize_reports_the_learned_medium_against_the_truth_per_encoding():
+    """Issue 41: each medium run's line says how far the learned sun is from the true one (degrees), its phase
+    against the true g, the airlight, extinction and height falloff beside the truth; and the summaries are
+    per family, kind and encoding."""
+    bench = _bench_generalize()
+    scene = REPO / "sample_data" / "fog"  # sun toward (0.3, 0.6, 0.75), HG g 0.6, scale height 2: falloff 0.5
+    sideways = {"sun_direction": [0.6, -0.3, 0.0], "airlight": [0.7, 0.7, 0.7], "mean_sigma_direct": [0.05] * 3,
+                "height_rate": 0.1, "phase": {"kind": "sggx", "weight": 0.0, "g": None}}
+    got = bench.medium_against_truth(sideways, scene)
+    assert got["sun_dir_err_deg"] == pytest.approx(90.0, abs=0.05)
+    assert got["phase"]["g_true"] == 0.6 and got["height_rate_true"] == pytest.approx(0.5)
+    assert got["sigma_true"] == 0.06 and got["airlight_true"] == [0.72, 0.75, 0.8]
+    same = bench.medium_against_truth({**sideways, "sun_direction": [0.6, 1.2, 1.5]}, scene)
+    assert same["sun_dir_err_deg"] == pytest.approx(0.0, abs=0.05)
+
+    def row(clean: float) -> dict:
+        return {"test_psnr": 30.0, "clean_surfaces": clean, "absrel": 0.1, "step_ms": 10.0}
+
+    lines = [bench.scene_line("fog-light", "fog", {"3dgs": row(15.0), "hybrid": row(15.0 + gain)}, encoding)
+             for gain, encoding in ((6.0, "linear"), (2.0, "srgb"), (4.0, "srgb"))]
+    assert [line["encoding"] for line in lines] == ["linear", "srgb", "srgb"]
+    srgb = bench.summary("fog", [l for l in lines if l["encoding"] == "srgb"], "synth", "srgb")
+    assert srgb["encoding"] == "srgb" and srgb["scenes"] == 2 and srgb["clean_gain_median"] == 3.0
