@@ -50,6 +50,8 @@ class CalibrateConfig:
     images: Path
     work: Path
     colmap: Path | None = None  # import this model instead of running SfM
+    llff: Path | None = None  # import LLFF poses_bounds.npy (pipelines.scene.pose_import), points triangulated
+    transforms: Path | None = None  # import a nerfstudio / instant-ngp transforms.json, points triangulated
     matcher: str = "auto"  # auto: sequential on an ordered sequence, exhaustive otherwise
     mapper: str = "auto"  # auto: incremental, and the global mapper where the incremental one splits
     enhance: str = "auto"  # feature extraction only: auto | none | wb | clahe | dehaze
@@ -74,7 +76,8 @@ def run(cfg: CalibrateConfig) -> Path:
     _validate(cfg)
     names = list_images(cfg.images)
     stage_dir = Path(cfg.work) / "calibrate"
-    inputs = {"images": cfg.images, "colmap": cfg.colmap, "mask": cfg.mask}
+    inputs = {"images": cfg.images, "colmap": cfg.colmap, "mask": cfg.mask, "llff": cfg.llff,
+              "transforms": cfg.transforms}
 
     def body(ctx: StageContext) -> None:
         good, bad = check_images(cfg.images, names, cfg.skip_bad)
@@ -84,6 +87,8 @@ def run(cfg: CalibrateConfig) -> Path:
             raise UserError(f"only {len(good)} readable image(s); calibration needs at least 3", cfg.images)
         if cfg.colmap is not None:
             report = _import_model(cfg, good, ctx)
+        elif cfg.llff is not None or cfg.transforms is not None:
+            report = _import_poses(cfg, good, ctx)
         else:
             report = _run_sfm(cfg, good, ctx)
         report["skipped_unreadable"] = bad
@@ -103,6 +108,10 @@ def run(cfg: CalibrateConfig) -> Path:
 
 
 def _validate(cfg: CalibrateConfig) -> None:
+    given = [flag for flag, value in (("--colmap", cfg.colmap), ("--llff", cfg.llff),
+                                      ("--transforms", cfg.transforms)) if value is not None]
+    if len(given) > 1:
+        raise UserError(f"{' and '.join(given)} both give poses; choose one")
     if cfg.device not in ("auto", "cpu", "cuda"):
         raise UserError(f"unknown device {cfg.device!r}; choose auto, cpu or cuda")
     if cfg.mapper not in mapper.MAPPERS:
@@ -354,6 +363,42 @@ def _import_model(cfg: CalibrateConfig, names: list[str], ctx: StageContext) -> 
             colmap_io.copy_pinhole(rec, cfg.images, ctx.staging)
         else:
             colmap_io.undistort(Path(cfg.colmap), cfg.images, ctx.staging)
+    report["normalization"] = colmap_io.normalization(ctx.staging / "sparse")
+    return report
+
+
+def _import_poses(cfg: CalibrateConfig, names: list[str], ctx: StageContext) -> dict:
+    """Poses from --llff or --transforms, points triangulated with them fixed, then as --colmap."""
+    import pycolmap
+
+    from .common.console import verbosity
+    from .scene import pose_import
+
+    with ctx.timed("read_poses"):
+        if cfg.llff is not None:
+            posed, record = pose_import.read_llff(cfg.llff, cfg.images, names)
+        else:
+            posed, record = pose_import.read_transforms(cfg.transforms, cfg.images, names)
+    device = pycolmap.Device.cuda if cfg.device == "cuda" or (cfg.device == "auto" and pycolmap.has_cuda) \
+        else pycolmap.Device.cpu
+    pycolmap.logging.minloglevel = 0 if verbosity() >= 2 else 3
+    with ctx.timed("triangulate"):
+        rec, choice = pose_import.triangulate(posed, cfg.images, ctx.staging, sfm_options(cfg), device, cfg.seed)
+    if rec.num_points3D() == 0:
+        raise UserError("no 3-D points could be triangulated with the imported poses (do they belong to "
+                        "these images?)", cfg.llff or cfg.transforms)
+    model_dir = ctx.staging / ".imported"
+    model_dir.mkdir()
+    rec.write(str(model_dir))
+    report = colmap_io.model_statistics(rec, names)
+    report["poses"] = record
+    report["matcher"] = choice
+    with ctx.timed("copy" if colmap_io.is_pinhole(rec) else "undistort"):
+        if colmap_io.is_pinhole(rec):
+            colmap_io.copy_pinhole(rec, cfg.images, ctx.staging)
+        else:
+            colmap_io.undistort(model_dir, cfg.images, ctx.staging)
+    shutil.rmtree(model_dir)
     report["normalization"] = colmap_io.normalization(ctx.staging / "sparse")
     return report
 

@@ -18,6 +18,12 @@ from ..options import force_opt, images_arg, output_opt, seed_opt, threads_opt
 @output_opt("work", "Workspace folder (calibrate/ is written inside it).")
 @click.option("--colmap", "colmap_model", type=click.Path(path_type=Path), default=None,
               help="Import this COLMAP model (sparse folder, bin or txt) instead of running SfM.")
+@click.option("--llff", type=click.Path(path_type=Path), default=None,
+              help="Import LLFF poses (poses_bounds.npy: row i is the i-th image by name); the points are "
+                   "triangulated with the poses fixed.")
+@click.option("--transforms", type=click.Path(path_type=Path), default=None,
+              help="Import a nerfstudio / instant-ngp transforms.json; the points are triangulated with the "
+                   "poses fixed.")
 @click.option("--matcher", type=click.Choice(MATCHERS), default="auto", show_default=True,
               help="auto: sequential (a window of 10 plus loop closure by retrieval) when the names form a "
                    "numeric run or neighbouring photos are far more alike than distant ones; exhaustive "
@@ -56,7 +62,7 @@ from ..options import force_opt, images_arg, output_opt, seed_opt, threads_opt
 @seed_opt
 @force_opt
 @threads_opt
-def command(images: Path, work: Path, colmap_model: Path | None, matcher: str, mapper: str, camera_model: str,
+def command(images: Path, work: Path, colmap_model: Path | None, llff: Path | None, transforms: Path | None, matcher: str, mapper: str, camera_model: str,
             single_camera: bool, max_image_size: int, mask: Path | None, skip_bad: bool,
             min_registered: float, device: str, seed: int, force: bool, num_threads: int | None, enhance: str,
             max_features: int, second_pass: bool, fast: bool, overlay_mask: bool) -> None:
@@ -70,12 +76,14 @@ def command(images: Path, work: Path, colmap_model: Path | None, matcher: str, m
     Examples:
       scatter-recon calibrate photos/ -o work/
       scatter-recon calibrate photos/ -o work/ --colmap photos/../sparse/0
+      scatter-recon calibrate scene/images_4 -o work/ --llff scene/poses_bounds.npy
+      scatter-recon calibrate scene/images -o work/ --transforms scene/transforms.json
       scatter-recon calibrate photos/ -o work/ --matcher sequential --mask masks/
       scatter-recon calibrate dive/ -o work/ --enhance wb
     """
     from pipelines.calibrate import CalibrateConfig, run
 
-    run(CalibrateConfig(images=images, work=work, colmap=colmap_model, matcher=matcher, mapper=mapper,
+    run(CalibrateConfig(images=images, work=work, colmap=colmap_model, llff=llff, transforms=transforms, matcher=matcher, mapper=mapper,
                         camera_model=camera_model, single_camera=single_camera,
                         max_image_size=max_image_size, mask=mask, skip_bad=skip_bad,
                         overlay="auto" if overlay_mask else "off",
