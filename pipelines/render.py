@@ -15,6 +15,9 @@ Writes ``WORK/render/<run>/``::
                                      medium, its colours are the clean scene's (what SuperSplat shows)
     cameras.json                     the cameras in the 3DGS reference layout (models with Gaussians)
     clean_scene.json                 with a medium: how to show point_cloud.ply clean elsewhere (background)
+    transforms.json                  ``--format nerfstudio``: the calibrated cameras in nerfstudio's layout
+                                     (OpenGL axes, per-frame intrinsics, file paths to calibrate/images/,
+                                     ply_file_path, the held-out split), for nerfstudio and gsplat tools
     medium.npz                       the medium on a regular grid over its box, and its lights
     manifest.json
 
@@ -37,6 +40,7 @@ from .common.stage import StageContext, run_stage
 
 SPLITS = ("test", "train", "all")
 PATHS = ("orbit", "interp", "none")
+FORMATS = ("3dgs", "nerfstudio")  # 3dgs: the PLY and cameras.json; nerfstudio: also transforms.json
 
 
 @dataclass
@@ -50,6 +54,7 @@ class RenderConfig:
     medium_resolution: int = 64  # nodes per axis of medium.npz
     backend: str = "auto"
     force: bool = False
+    export_format: str = "3dgs"
 
 
 def _check(cfg: RenderConfig) -> None:
@@ -59,6 +64,8 @@ def _check(cfg: RenderConfig) -> None:
         raise UserError(f"--path must be one of {', '.join(PATHS)}, got {cfg.path!r}")
     if cfg.frames < 1 or not cfg.fps > 0:
         raise UserError(f"--frames must be ≥ 1 and --fps > 0, got {cfg.frames} and {cfg.fps}")
+    if cfg.export_format not in FORMATS:
+        raise UserError(f"--format must be one of {', '.join(FORMATS)}, got {cfg.export_format!r}")
     if cfg.medium_resolution < 2:
         raise UserError(f"--medium-resolution must be ≥ 2, got {cfg.medium_resolution}")
 
@@ -152,13 +159,17 @@ def _render_all(cfg: RenderConfig, run_dir: Path, device: torch.device, ctx: Sta
             write_clean_scene(ctx.staging / "clean_scene.json", "point_cloud.ply", grid["background"], degree,
                               dataset.views)
             ctx.outputs["clean_scene"] = "clean_scene.json"
+    if cfg.export_format == "nerfstudio":
+        write_nerfstudio(ctx.staging / "transforms.json", Path(cfg.work), Path(cfg.work) / "render" / cfg.run_name,
+                         dataset, "point_cloud.ply" if ply is not None else None)
+        ctx.outputs["transforms"] = "transforms.json"
     rate = f"{fps:.1f} FPS" if fps else "no views"
     info(f"render: {len(views)} {cfg.split} views of {cfg.run_name} at {rate} (render only, "
          f"{views[0].width}×{views[0].height})" if views else f"render: no {cfg.split} views")
     if "video" in ctx.extra:
         info(f"render: video of {ctx.extra['video']['frames']} frames ({cfg.path}) at "
              f"{ctx.extra['video']['render_fps'] or 0:.1f} FPS")
-    files = "".join(f", {ctx.outputs[key]}" for key in ("point_cloud", "cameras", "medium", "clean_scene", "video")
+    files = "".join(f", {ctx.outputs[key]}" for key in ("point_cloud", "cameras", "medium", "clean_scene", "transforms", "video")
                     if key in ctx.outputs)
     info(f"render: images in {cfg.split}/{{rgb,clean,medium,depth,depth_color,transmission,alpha}}/{files} → "
          f"{Path(cfg.work) / 'render' / cfg.run_name}")
@@ -194,6 +205,21 @@ def _write_video(cfg: RenderConfig, model, dataset, degree: int, device, path: P
 
     count = write_video(path, frames(), cfg.fps)
     return count, (count / clock["s"] if clock["s"] > 0 else None)
+
+
+def write_nerfstudio(path: Path, work: Path, stage_dir: Path, dataset, ply_name: str | None) -> Path:
+    """``transforms.json`` for the calibrated cameras at the size of their files (a run trained with
+    --downscale still points at the full-size images), with the held-out views as nerfstudio's val/test."""
+    import os
+
+    from .scene import colmap as colmap_io
+    from .scene import pose_import
+
+    images = pose_import.from_views(colmap_io.views(colmap_io.read_model(work / "calibrate" / "sparse")))
+    paths = {i.name: Path(os.path.relpath(work / "calibrate" / "images" / i.name, stage_dir)).as_posix()
+             for i in images}
+    test = [dataset.views[k].name for k in dataset.split("test")]
+    return pose_import.write_transforms(path, images, paths, ply_file_path=ply_name, test_names=test)
 
 
 def depth_png_scale(far: float) -> float:

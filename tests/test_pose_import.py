@@ -195,3 +195,39 @@ def test_bad_pose_files_are_one_line_errors_naming_the_file(scene, tmp_path):
                          "transforms.json", "nothing.png")
     both = invoke("calibrate", scene / "images", "-o", tmp_path / "w4", "--llff", short, "--transforms", broken)
     assert_clean_failure(both, "--llff and --transforms")
+
+
+# ----------------------------------------------------------------------------------- render export
+
+
+def test_a_run_exported_for_nerfstudio_reads_back_to_the_same_cameras(scene, tmp_path):
+    from pipelines.calibrate import CalibrateConfig
+    from pipelines.calibrate import run as calibrate
+    from pipelines.model.strategy import DensifyConfig
+    from pipelines.render import RenderConfig
+    from pipelines.render import run as render
+    from pipelines.scene import pose_import
+    from pipelines.scene.dataset import test_indices
+    from pipelines.seed import SeedConfig
+    from pipelines.seed import run as seed
+    from pipelines.train import TrainConfig
+    from pipelines.train import run as train
+    from tests.test_train import BACKEND
+
+    work = tmp_path / "work"
+    calibrate(CalibrateConfig(images=scene / "images", work=work, colmap=scene / "sparse" / "0"))
+    seed(SeedConfig(work=work))
+    train(TrainConfig(work=work, model="3dgs", max_steps=4, checkpoint_every=4, eval_every=0, log_every=2,
+                      backend=BACKEND, densify=DensifyConfig(enabled=False)))
+    out = render(RenderConfig(work=work, run_name="3dgs", path="none", backend=BACKEND, export_format="nerfstudio"))
+    doc = json.loads((out / "transforms.json").read_text())
+    assert doc["ply_file_path"] == "point_cloud.ply" and (out / doc["ply_file_path"]).is_file()
+    # file paths resolve from the file's folder to the calibrated images, as nerfstudio resolves them
+    assert all((out / f["file_path"]).is_file() for f in doc["frames"])
+    want = truth(scene)
+    names = [i.name for i in want]
+    held_out = {names[k] for k in test_indices(len(names))}
+    assert {Path(p).name for p in doc["test_filenames"]} == held_out
+    assert {Path(p).name for p in doc["train_filenames"]} == set(names) - held_out
+    got, _ = pose_import.read_transforms(out / "transforms.json", work / "calibrate" / "images", names)
+    assert_same_cameras(got, want)
