@@ -33,7 +33,7 @@ from .common.errors import UserError
 from .common.stage import StageContext, run_stage
 from .io.images import check_images, list_images
 from .scene import colmap as colmap_io
-from .scene import mapper, sfm
+from .scene import captures, mapper, sfm
 
 MATCHERS = ("auto", "exhaustive", "sequential")
 OVERLAY_MODES = ("auto", "off")
@@ -52,6 +52,8 @@ class CalibrateConfig:
     colmap: Path | None = None  # import this model instead of running SfM
     llff: Path | None = None  # import LLFF poses_bounds.npy (pipelines.scene.pose_import), points triangulated
     transforms: Path | None = None  # import a nerfstudio / instant-ngp transforms.json, points triangulated
+    frames: int | None = None  # a video: about this many frames (pipelines.scene.video_frames)
+    every: float | None = None  # a video: one frame per this many seconds instead
     matcher: str = "auto"  # auto: sequential on an ordered sequence, exhaustive otherwise
     mapper: str = "auto"  # auto: incremental, and the global mapper where the incremental one splits
     enhance: str = "auto"  # feature extraction only: auto | none | wb | clahe | dehaze
@@ -74,10 +76,14 @@ class CalibrateConfig:
 def run(cfg: CalibrateConfig) -> Path:
     """Run (or skip) the stage; returns ``WORK/calibrate``."""
     _validate(cfg)
+    given = cfg  # what the manifest records: the video or RAW folder itself
+    # A video or a folder of RAW photos becomes a folder of photos first (pipelines.scene.captures).
+    prepared = captures.prepare(cfg.images, cfg.work, target=cfg.frames, every_s=cfg.every, force=cfg.force)
+    cfg = dataclasses.replace(cfg, images=prepared.images)
     names = list_images(cfg.images)
     stage_dir = Path(cfg.work) / "calibrate"
-    inputs = {"images": cfg.images, "colmap": cfg.colmap, "mask": cfg.mask, "llff": cfg.llff,
-              "transforms": cfg.transforms}
+    inputs = {"images": given.images, "colmap": cfg.colmap, "mask": cfg.mask, "llff": cfg.llff,
+              "transforms": cfg.transforms, "prepared": None if prepared.kind == "folder" else prepared.images}
 
     def body(ctx: StageContext) -> None:
         good, bad = check_images(cfg.images, names, cfg.skip_bad)
@@ -92,6 +98,8 @@ def run(cfg: CalibrateConfig) -> Path:
         else:
             report = _run_sfm(cfg, good, ctx)
         report["skipped_unreadable"] = bad
+        if prepared.record is not None:
+            report[prepared.kind] = prepared.record  # "video": every kept frame and why; "raw": the decode
         report["timings_s"] = dict(ctx.timings)
         atomic.write_json(ctx.staging / "report.json", report)
         ctx.outputs.update(
@@ -102,7 +110,7 @@ def run(cfg: CalibrateConfig) -> Path:
         ctx.extra["summary"] = {k: report[k] for k in ("registered", "total", "num_points3D")}
         print_report(report)
 
-    out = run_stage(stage_dir, "calibrate", inputs, cfg, body, force=cfg.force)
+    out = run_stage(stage_dir, "calibrate", inputs, given, body, force=cfg.force)
     info(f"calibrate: outputs in {out} (images/, sparse/, report.json)")
     return out
 
@@ -112,6 +120,7 @@ def _validate(cfg: CalibrateConfig) -> None:
                                       ("--transforms", cfg.transforms)) if value is not None]
     if len(given) > 1:
         raise UserError(f"{' and '.join(given)} both give poses; choose one")
+    captures.check_options(cfg.images, cfg.frames, cfg.every)
     if cfg.device not in ("auto", "cpu", "cuda"):
         raise UserError(f"unknown device {cfg.device!r}; choose auto, cpu or cuda")
     if cfg.mapper not in mapper.MAPPERS:

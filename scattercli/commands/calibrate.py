@@ -24,6 +24,11 @@ from ..options import force_opt, images_arg, output_opt, seed_opt, threads_opt
 @click.option("--transforms", type=click.Path(path_type=Path), default=None,
               help="Import a nerfstudio / instant-ngp transforms.json; the points are triangulated with the "
                    "poses fixed.")
+@click.option("--frames", "target_frames", type=int, default=None, metavar="N",
+              help="A video: choose about N frames (the overlap threshold bisected) [frames where the overlap "
+                   "with the last kept one falls below 0.8].")
+@click.option("--every", "every_s", type=float, default=None, metavar="SECONDS",
+              help="A video: one frame per SECONDS instead, the sharpest of each window.")
 @click.option("--matcher", type=click.Choice(MATCHERS), default="auto", show_default=True,
               help="auto: sequential (a window of 10 plus loop closure by retrieval) when the names form a "
                    "numeric run or neighbouring photos are far more alike than distant ones; exhaustive "
@@ -62,11 +67,17 @@ from ..options import force_opt, images_arg, output_opt, seed_opt, threads_opt
 @seed_opt
 @force_opt
 @threads_opt
-def command(images: Path, work: Path, colmap_model: Path | None, llff: Path | None, transforms: Path | None, matcher: str, mapper: str, camera_model: str,
+def command(images: Path, work: Path, colmap_model: Path | None, llff: Path | None, transforms: Path | None,
+            target_frames: int | None, every_s: float | None, matcher: str, mapper: str, camera_model: str,
             single_camera: bool, max_image_size: int, mask: Path | None, skip_bad: bool,
             min_registered: float, device: str, seed: int, force: bool, num_threads: int | None, enhance: str,
             max_features: int, second_pass: bool, fast: bool, overlay_mask: bool) -> None:
     """Camera poses for the photos in IMAGES, written to WORK/calibrate/.
+
+    IMAGES is a folder of photos, a folder of camera RAW files (.dng .cr2 .nef .arw .raf .rw2 .orf:
+    decoded to linear light, stored as sRGB-encoded PNGs in WORK/developed/), or a video file, whose
+    sharp frames are chosen closer together where the view changes fast (WORK/frames/; report.json lists
+    every kept frame, its time and why it was kept).
 
     Runs pycolmap in-process (SIFT, matching, incremental or global mapping), keeps the largest model and
     undistorts it to PINHOLE; or, with --colmap, imports an existing model. Murky or hazy photos are
@@ -80,10 +91,12 @@ def command(images: Path, work: Path, colmap_model: Path | None, llff: Path | No
       scatter-recon calibrate scene/images -o work/ --transforms scene/transforms.json
       scatter-recon calibrate photos/ -o work/ --matcher sequential --mask masks/
       scatter-recon calibrate dive/ -o work/ --enhance wb
+      scatter-recon calibrate dive.mp4 -o work/ --frames 80
     """
     from pipelines.calibrate import CalibrateConfig, run
 
-    run(CalibrateConfig(images=images, work=work, colmap=colmap_model, llff=llff, transforms=transforms, matcher=matcher, mapper=mapper,
+    run(CalibrateConfig(images=images, work=work, colmap=colmap_model, llff=llff, transforms=transforms,
+                        frames=target_frames, every=every_s, matcher=matcher, mapper=mapper,
                         camera_model=camera_model, single_camera=single_camera,
                         max_image_size=max_image_size, mask=mask, skip_bad=skip_bad,
                         overlay="auto" if overlay_mask else "off",

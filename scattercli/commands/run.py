@@ -24,6 +24,15 @@ def _stage_args(option: str):
 @output_opt("work", "Workspace folder.")
 @click.option("--colmap", "colmap_model", type=click.Path(path_type=Path), default=None,
               help="Import this COLMAP model instead of running SfM (as calibrate --colmap).")
+@click.option("--llff", type=click.Path(path_type=Path), default=None,
+              help="Import LLFF poses_bounds.npy instead of running SfM (as calibrate --llff).")
+@click.option("--transforms", type=click.Path(path_type=Path), default=None,
+              help="Import a nerfstudio transforms.json instead of running SfM (as calibrate --transforms).")
+@click.option("--video-frames", type=int, default=None, metavar="N",
+              help="IMAGES is a video: choose about N of its frames (calibrate --frames; --frames here is the "
+                   "rendered video's length).")
+@click.option("--every", "every_s", type=float, default=None, metavar="SECONDS",
+              help="IMAGES is a video: one frame per SECONDS (as calibrate --every).")
 @click.option("--model", default="full", show_default=True, help="What to train (as train --model).")
 @medium_opt("Medium of the models that have one (as train --medium) [fog].")
 @click.option("--run", "run_name", default=None, metavar="NAME", help="Run name (default: the model name).")
@@ -48,11 +57,13 @@ def _stage_args(option: str):
 @_stage_args("render")
 @_stage_args("eval")
 @click.pass_context
-def command(ctx: click.Context, images: Path, work: Path, colmap_model: Path | None, model: str, medium_kind,
+def command(ctx: click.Context, images: Path, work: Path, colmap_model: Path | None, llff: Path | None,
+            transforms: Path | None, video_frames: int | None, every_s: float | None, model: str, medium_kind,
             run_name: str | None, max_steps: int | None, max_minutes: float | None, downscale: int | None,
             backend: str, seed: int, camera_path: str, frames: int | None, gt_dir: Path | None,
             allow_partial: bool, calibrate_args: str, seed_args: str, train_args: str, render_args: str, eval_args: str) -> None:
     """Photos in IMAGES to an evaluated reconstruction in WORK: calibrate, seed, train, render and eval.
+    IMAGES may also be a video file or a folder of camera RAW files (see `scatter-recon calibrate -h`).
 
     Every stage is skipped when it is already done with the same inputs and options, and an interrupted
     training run resumes from its last checkpoint, so the same command picks up where it stopped. Any
@@ -63,13 +74,16 @@ def command(ctx: click.Context, images: Path, work: Path, colmap_model: Path | N
     Examples:
       scatter-recon run photos/ -o work/
       scatter-recon run photos/ -o work/ --model hybrid --medium water --max-minutes 10
+      scatter-recon run dive.mp4 -o work/ --video-frames 80 --medium water
       scatter-recon run scene/images -o work/ --colmap scene/sparse/0 --train-args "--lambda-hl 2 --no-mf"
     """
     from pipelines.common.console import console
     from pipelines.common.stage import read_manifest
 
     name = run_name or model
-    calibrate = [str(images), "-o", str(work), *_given(("--colmap", colmap_model)), "--seed", str(seed),
+    calibrate = [str(images), "-o", str(work), *_given(("--colmap", colmap_model), ("--llff", llff),
+                                                       ("--transforms", transforms), ("--frames", video_frames),
+                                                       ("--every", every_s)), "--seed", str(seed),
                  *shlex.split(calibrate_args)]
     seed_cmd = [str(work), *shlex.split(seed_args)]
     train = [str(work), "--model", model, "--run", name, "--seed", str(seed), "--backend", backend,
