@@ -131,6 +131,10 @@ def test_a_broken_video_is_a_one_line_error_naming_it(tmp_path):
     photos.mkdir()
     assert_clean_failure(invoke("calibrate", photos, "-o", tmp_path / "w3", "--frames", "10"),
                          "photos", "not a video")
+    # run hands the video and its frame options to calibrate, and stops there with the same line
+    assert_clean_failure(invoke("run", junk, "-o", tmp_path / "w4", "--video-frames", "10"), "junk.mp4")
+    assert_clean_failure(invoke("calibrate", junk, "-o", tmp_path / "w5", "--frames", "10", "--every", "1"),
+                         "--frames and --every")
 
 
 def test_calibrate_a_video_registers_its_chosen_frames_and_reports_each_one(tmp_path):

@@ -335,7 +335,9 @@ def triangulate(images: list[PosedImage], image_dir: Path, work: Path, opts, dev
     ``opts`` is a pipelines.scene.sfm.SfmOptions (features, matcher, threads); ``work`` an empty folder
     that receives ``database.db``. Returns (the model with its points, the matcher's record).
     """
+    import dataclasses
     import functools
+    import shutil
 
     import pycolmap
 
@@ -344,8 +346,8 @@ def triangulate(images: list[PosedImage], image_dir: Path, work: Path, opts, dev
 
     names = [image.name for image in images]
     shared = len({_camera_key(i) for i in images}) == 1
-    opts = sfm.SfmOptions(**{**opts.__dict__, "images": Path(image_dir), "camera_model": images[0].model,
-                             "single_camera": shared})
+    # one camera row per distinct camera: shared when every image has the same, else one per image
+    opts = dataclasses.replace(opts, images=Path(image_dir), camera_model=images[0].model, single_camera=shared)
     database = Path(work) / "database.db"
     sfm.insert_in_order(opts, names, image_dir, database)
     by_name = {i.name: i for i in images}
@@ -379,7 +381,5 @@ def triangulate(images: list[PosedImage], image_dir: Path, work: Path, opts, dev
     result = colmap_io.in_worker(lambda token: pycolmap.triangulate_points(
         rec, database, image_dir, out, clear_points=True, options=options, refine_intrinsics=False,
         cancellation_token=token), seed=seed, cancellable=True)
-    import shutil
-
     shutil.rmtree(out)
     return result, choice
