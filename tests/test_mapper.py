@@ -185,6 +185,9 @@ def test_incremental_mapper_splits_the_turn_and_auto_keeps_it_one_model(turn):
     assert record["used"] == "global" and best.num_reg_images() == len(truth)  # ... then one model
     assert record["reason"].startswith(f"incremental split {sorted((m.num_reg_images() for m in models.values()), reverse=True)}")
     assert record["global"]["agreement_rms"] <= AGREEMENT and "registered 20 in one model" in record["reason"]
+    # and it agrees with the smaller incremental model as well, on the views that one has
+    others = record["global"]["agreement_other_models"]
+    assert others and all(o["agreement_rms"] <= AGREEMENT and o["common_images"] >= 3 for o in others), others
     # The centres are the true ones to a few per cent of the 2.5 m path (measured: 4.8 cm RMS, 9.7 cm at
     # worst; one model of the wrong shape would be off by metres), the focal the incremental model found.
     err = colmap_io.centre_alignment_errors(colmap_io.camera_centers(best), truth, 1.0)

@@ -9,7 +9,9 @@ one model; on pool-turn it is accurate only with the intrinsics held at the incr
 when it splits the images into several models, GLOMAP with the largest model's camera held fixed; the
 global model is kept when it registers more images and its camera centres agree with the incremental
 model's on the images both have (RMS after a similarity, within AGREEMENT of the incremental model's
-radius: pool-turn's global model is 2.7 % off with the camera held, 15.7 % with its own).
+radius: pool-turn's global model is 2.7 % off with the camera held, 15.7 % with its own), and with
+each of the other incremental models of MIN_CHECKED images or more on theirs (a piece joined in the wrong
+place agrees with the largest model and not with its own).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from .sfm import SfmOptions, largest, map_images, model_sizes
 
 MAPPERS = ("auto", "incremental", "global")
 AGREEMENT = 0.05
+MIN_CHECKED = 3  # incremental models of at least this many images are checked against the global one
 
 
 def global_options(cfg: SfmOptions, device, camera_fixed: bool):
@@ -115,6 +118,19 @@ def choose_model(cfg: SfmOptions, mapper: str, database: Path, out: Path, n_imag
         return models, best, record | {"global": tried, "reason": (
             f"incremental split {sizes}; the global model ({candidate.num_reg_images()} images) disagrees with "
             f"the largest on {common} shared images ({off:.1%} of its radius > {AGREEMENT:.0%})")}
+    # The smaller models too: where the global mapper joins a piece in the wrong place, only that piece's own
+    # model shows it (every 4th-ish pool-turn frame chosen by overlap: 18 % off on the 3-image model, 2.1 % on
+    # the largest, and a path 50 cm off; a reprojection error does not show it, 0.57 px).
+    others = [(agreement(candidate, m), m.num_reg_images()) for m in models.values()
+              if m is not best and m.num_reg_images() >= MIN_CHECKED]
+    tried["agreement_other_models"] = [{"images": n, "agreement_rms": round(o, 4), "common_images": c}
+                                       for (o, c), n in others]
+    worst = max(others, key=lambda item: item[0][0], default=None)
+    if worst is not None and worst[0][0] > AGREEMENT:
+        (o, c), n = worst
+        return models, best, record | {"global": tried, "reason": (
+            f"incremental split {sizes}; the global model ({candidate.num_reg_images()} images) disagrees with "
+            f"the model of {n} on {c} shared images ({o:.1%} of its radius > {AGREEMENT:.0%})")}
     return models, candidate, record | {"used": "global", "global": tried, "reason": (
         f"incremental split {sizes}; the global mapper with its camera held registered "
         f"{candidate.num_reg_images()} in one model, {off:.1%} of the radius from the largest on {common} shared images")}
