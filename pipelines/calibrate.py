@@ -1,4 +1,8 @@
-"""Stage `calibrate`: camera poses from photos (pycolmap SfM) or from an existing COLMAP model.
+"""Stage `calibrate`: camera poses from photos (pycolmap SfM), from an existing COLMAP model, or from an
+LLFF / nerfstudio pose file (pipelines.scene.pose_import: the points triangulated with the poses fixed).
+
+What it is given picks the reader: a folder of photos is read as it is; a video file, or a folder of
+camera RAW files, is first made into one (pipelines.scene.captures: WORK/frames/, WORK/developed/).
 
 Writes ``WORK/calibrate/``::
 
