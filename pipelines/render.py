@@ -18,6 +18,8 @@ Writes ``WORK/render/<run>/``::
     transforms.json                  ``--format nerfstudio``: the calibrated cameras in nerfstudio's layout
                                      (OpenGL axes, per-frame intrinsics, file paths to calibrate/images/,
                                      ply_file_path, the held-out split), for nerfstudio and gsplat tools
+    points3D.ply                     ``--format nerfstudio``: the Gaussians' centres and degree-0 colours as
+                                     a plain coloured point cloud (transforms.json's ply_file_path)
     medium.npz                       the medium on a regular grid over its box, and its lights
     manifest.json
 
@@ -160,8 +162,16 @@ def _render_all(cfg: RenderConfig, run_dir: Path, device: torch.device, ctx: Sta
                               dataset.views)
             ctx.outputs["clean_scene"] = "clean_scene.json"
     if cfg.export_format == "nerfstudio":
+        points = None
+        if ply is not None:
+            # nerfstudio reads ply_file_path with open3d as points and colours (red green blue), which a
+            # Gaussian PLY has not: the Gaussians' centres with their degree-0 colour go beside it.
+            from .io.ply import sh_dc_to_rgb, write_point_ply
+
+            write_point_ply(ctx.staging / "points3D.ply", ply.means, sh_dc_to_rgb(ply.sh_dc))
+            ctx.outputs["points3D"] = points = "points3D.ply"
         write_nerfstudio(ctx.staging / "transforms.json", Path(cfg.work), Path(cfg.work) / "render" / cfg.run_name,
-                         dataset, "point_cloud.ply" if ply is not None else None)
+                         dataset, points, "point_cloud.ply" if ply is not None else None)
         ctx.outputs["transforms"] = "transforms.json"
     rate = f"{fps:.1f} FPS" if fps else "no views"
     info(f"render: {len(views)} {cfg.split} views of {cfg.run_name} at {rate} (render only, "
@@ -169,7 +179,7 @@ def _render_all(cfg: RenderConfig, run_dir: Path, device: torch.device, ctx: Sta
     if "video" in ctx.extra:
         info(f"render: video of {ctx.extra['video']['frames']} frames ({cfg.path}) at "
              f"{ctx.extra['video']['render_fps'] or 0:.1f} FPS")
-    files = "".join(f", {ctx.outputs[key]}" for key in ("point_cloud", "cameras", "medium", "clean_scene", "transforms", "video")
+    files = "".join(f", {ctx.outputs[key]}" for key in ("point_cloud", "cameras", "medium", "clean_scene", "transforms", "points3D", "video")
                     if key in ctx.outputs)
     info(f"render: images in {cfg.split}/{{rgb,clean,medium,depth,depth_color,transmission,alpha}}/{files} → "
          f"{Path(cfg.work) / 'render' / cfg.run_name}")
@@ -207,11 +217,14 @@ def _write_video(cfg: RenderConfig, model, dataset, degree: int, device, path: P
     return count, (count / clock["s"] if clock["s"] > 0 else None)
 
 
-def write_nerfstudio(path: Path, work: Path, stage_dir: Path, dataset, ply_name: str | None) -> Path:
+def write_nerfstudio(path: Path, work: Path, stage_dir: Path, dataset, points_name: str | None,
+                     gaussians_name: str | None) -> Path:
     """``transforms.json`` for the calibrated cameras at the size of their files (a run trained with
-    --downscale still points at the full-size images), with the held-out views as nerfstudio's val/test."""
+    --downscale still points at the full-size images), with the held-out views as nerfstudio's val/test;
+    ``ply_file_path`` names the coloured points, ``gaussians_ply`` (our key) the Gaussian PLY."""
     import os
 
+    from .common.atomic import write_json
     from .scene import colmap as colmap_io
     from .scene import pose_import
 
@@ -219,7 +232,10 @@ def write_nerfstudio(path: Path, work: Path, stage_dir: Path, dataset, ply_name:
     paths = {i.name: Path(os.path.relpath(work / "calibrate" / "images" / i.name, stage_dir)).as_posix()
              for i in images}
     test = [dataset.views[k].name for k in dataset.split("test")]
-    return pose_import.write_transforms(path, images, paths, ply_file_path=ply_name, test_names=test)
+    doc = pose_import.transforms_document(images, paths, ply_file_path=points_name, test_names=test)
+    if gaussians_name is not None:
+        doc["gaussians_ply"] = gaussians_name
+    return write_json(path, doc)
 
 
 def depth_png_scale(far: float) -> float:

@@ -221,7 +221,18 @@ def test_a_run_exported_for_nerfstudio_reads_back_to_the_same_cameras(scene, tmp
                       backend=BACKEND, densify=DensifyConfig(enabled=False)))
     out = render(RenderConfig(work=work, run_name="3dgs", path="none", backend=BACKEND, export_format="nerfstudio"))
     doc = json.loads((out / "transforms.json").read_text())
-    assert doc["ply_file_path"] == "point_cloud.ply" and (out / doc["ply_file_path"]).is_file()
+    # ply_file_path is read by nerfstudio with open3d as points and colours: the Gaussians' centres and
+    # their degree-0 colours; the Gaussian PLY itself is named beside it
+    import open3d as o3d
+
+    from pipelines.io.ply import read_gaussian_ply, sh_dc_to_rgb
+
+    assert doc["ply_file_path"] == "points3D.ply" and doc["gaussians_ply"] == "point_cloud.ply"
+    gaussians = read_gaussian_ply(out / doc["gaussians_ply"])
+    cloud = o3d.io.read_point_cloud(str(out / doc["ply_file_path"]))
+    np.testing.assert_allclose(np.asarray(cloud.points), gaussians.means, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(cloud.colors), np.clip(sh_dc_to_rgb(gaussians.sh_dc), 0, 1), atol=0.5 / 255 + 1e-6)
+    assert len(gaussians) > 0
     # file paths resolve from the file's folder to the calibrated images, as nerfstudio resolves them
     assert all((out / f["file_path"]).is_file() for f in doc["frames"])
     want = truth(scene)

@@ -82,6 +82,24 @@ def write_gaussian_ply(path: Path, g: GaussianPly) -> Path:
     return Path(path)
 
 
+def write_point_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> Path:
+    """A plain coloured point cloud: x y z (float32) and red green blue (uint8 from ``rgb`` in [0, 1]), the
+    properties open3d and nerfstudio read as points and colours."""
+    from plyfile import PlyData, PlyElement
+
+    xyz = np.asarray(xyz, np.float32).reshape(-1, 3)
+    colours = np.clip(np.round(np.asarray(rgb, np.float64).reshape(-1, 3) * 255.0), 0, 255).astype(np.uint8)
+    vertex = np.empty(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                       ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    for i, name in enumerate(("x", "y", "z")):
+        vertex[name] = xyz[:, i]
+    for i, name in enumerate(("red", "green", "blue")):
+        vertex[name] = colours[:, i]
+    with atomic_path(Path(path)) as tmp:
+        PlyData([PlyElement.describe(vertex, "vertex")], text=False, byte_order="<").write(str(tmp))
+    return Path(path)
+
+
 def read_gaussian_ply(path: Path) -> GaussianPly:
     from plyfile import PlyData
 
