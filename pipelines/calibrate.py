@@ -1,4 +1,8 @@
-"""Stage `calibrate`: camera poses from photos (pycolmap SfM) or from an existing COLMAP model.
+"""Stage `calibrate`: camera poses from photos (pycolmap SfM), from an existing COLMAP model, or from an
+LLFF / nerfstudio pose file (pipelines.scene.pose_import: the points triangulated with the poses fixed).
+
+What it is given picks the reader: a folder of photos is read as it is; a video file, or a folder of
+camera RAW files, is first made into one (pipelines.scene.captures: WORK/frames/, WORK/developed/).
 
 Writes ``WORK/calibrate/``::
 
@@ -35,7 +39,7 @@ from .common.stage import StageContext, run_stage
 from .io.encoding import ENCODINGS
 from .io.images import check_images, list_images
 from .scene import colmap as colmap_io
-from .scene import mapper, sfm
+from .scene import captures, mapper, sfm
 from .scene.dataset import SCENE_RECORD
 
 MATCHERS = ("auto", "exhaustive", "sequential")
@@ -53,6 +57,10 @@ class CalibrateConfig:
     images: Path
     work: Path
     colmap: Path | None = None  # import this model instead of running SfM
+    llff: Path | None = None  # import LLFF poses_bounds.npy (pipelines.scene.pose_import), points triangulated
+    transforms: Path | None = None  # import a nerfstudio / instant-ngp transforms.json, points triangulated
+    frames: int | None = None  # a video: about this many frames (pipelines.scene.video_frames)
+    every: float | None = None  # a video: one frame per this many seconds instead
     matcher: str = "auto"  # auto: sequential on an ordered sequence, exhaustive otherwise
     mapper: str = "auto"  # auto: incremental, and the global mapper where the incremental one splits
     enhance: str = "auto"  # feature extraction only: auto | none | wb | clahe | dehaze
@@ -75,12 +83,15 @@ class CalibrateConfig:
     encoding: str = "auto"
 
 
-def resolve_encoding(cfg: CalibrateConfig) -> tuple[str, str]:
-    """(encoding, why) for ``cfg.encoding``: as given, or for ``auto`` what the scene beside the images says."""
+def resolve_encoding(cfg: CalibrateConfig, kind: str = "folder") -> tuple[str, str]:
+    """(encoding, why) for ``cfg.encoding``: as given, or for ``auto`` what the scene beside the images says
+    (a video's frames and developed RAW photos are sRGB: `captures` writes them so)."""
     from .scene.dataset import read_encoding
 
     if cfg.encoding != "auto":
         return cfg.encoding, "--encoding"
+    if kind in ("video", "raw"):
+        return "srgb", f"{kind}: its frames are written sRGB-encoded"
     try:
         return read_encoding(Path(cfg.images).parent)
     except UserError as exc:
@@ -91,9 +102,14 @@ def resolve_encoding(cfg: CalibrateConfig) -> tuple[str, str]:
 def run(cfg: CalibrateConfig) -> Path:
     """Run (or skip) the stage; returns ``WORK/calibrate``."""
     _validate(cfg)
+    given = cfg  # what the manifest records: the video or RAW folder itself
+    # A video or a folder of RAW photos becomes a folder of photos first (pipelines.scene.captures).
+    prepared = captures.prepare(cfg.images, cfg.work, target=cfg.frames, every_s=cfg.every, force=cfg.force)
+    cfg = dataclasses.replace(cfg, images=prepared.images)
     names = list_images(cfg.images)
     stage_dir = Path(cfg.work) / "calibrate"
-    inputs = {"images": cfg.images, "colmap": cfg.colmap, "mask": cfg.mask}
+    inputs = {"images": given.images, "colmap": cfg.colmap, "mask": cfg.mask, "llff": cfg.llff,
+              "transforms": cfg.transforms, "prepared": None if prepared.kind == "folder" else prepared.images}
 
     def body(ctx: StageContext) -> None:
         good, bad = check_images(cfg.images, names, cfg.skip_bad)
@@ -103,11 +119,15 @@ def run(cfg: CalibrateConfig) -> Path:
             raise UserError(f"only {len(good)} readable image(s); calibration needs at least 3", cfg.images)
         if cfg.colmap is not None:
             report = _import_model(cfg, good, ctx)
+        elif cfg.llff is not None or cfg.transforms is not None:
+            report = _import_poses(cfg, good, ctx)
         else:
             report = _run_sfm(cfg, good, ctx)
         report["skipped_unreadable"] = bad
+        if prepared.record is not None:
+            report[prepared.kind] = prepared.record  # "video": every kept frame and why; "raw": the decode
         report["timings_s"] = dict(ctx.timings)
-        encoding, why = resolve_encoding(cfg)
+        encoding, why = resolve_encoding(cfg, prepared.kind)
         report["encoding"] = {"encoding": encoding, "from": why}
         atomic.write_json(ctx.staging / "report.json", report)
         atomic.write_json(ctx.staging / SCENE_RECORD, {"encoding": encoding, "encoding_from": why})
@@ -119,7 +139,7 @@ def run(cfg: CalibrateConfig) -> Path:
         ctx.extra["summary"] = {k: report[k] for k in ("registered", "total", "num_points3D")}
         print_report(report)
 
-    out = run_stage(stage_dir, "calibrate", inputs, cfg, body, force=cfg.force)
+    out = run_stage(stage_dir, "calibrate", inputs, given, body, force=cfg.force)
     info(f"calibrate: outputs in {out} (images/, sparse/, report.json)")
     return out
 
@@ -127,6 +147,11 @@ def run(cfg: CalibrateConfig) -> Path:
 def _validate(cfg: CalibrateConfig) -> None:
     if cfg.encoding not in ("auto", *ENCODINGS):
         raise UserError(f"unknown encoding {cfg.encoding!r}; choose auto, {', '.join(ENCODINGS)}")
+    given = [flag for flag, value in (("--colmap", cfg.colmap), ("--llff", cfg.llff),
+                                      ("--transforms", cfg.transforms)) if value is not None]
+    if len(given) > 1:
+        raise UserError(f"{' and '.join(given)} both give poses; choose one")
+    captures.check_options(cfg.images, cfg.frames, cfg.every)
     if cfg.device not in ("auto", "cpu", "cuda"):
         raise UserError(f"unknown device {cfg.device!r}; choose auto, cpu or cuda")
     if cfg.mapper not in mapper.MAPPERS:
@@ -378,6 +403,42 @@ def _import_model(cfg: CalibrateConfig, names: list[str], ctx: StageContext) -> 
             colmap_io.copy_pinhole(rec, cfg.images, ctx.staging)
         else:
             colmap_io.undistort(Path(cfg.colmap), cfg.images, ctx.staging)
+    report["normalization"] = colmap_io.normalization(ctx.staging / "sparse")
+    return report
+
+
+def _import_poses(cfg: CalibrateConfig, names: list[str], ctx: StageContext) -> dict:
+    """Poses from --llff or --transforms, points triangulated with them fixed, then as --colmap."""
+    import pycolmap
+
+    from .common.console import verbosity
+    from .scene import pose_import
+
+    with ctx.timed("read_poses"):
+        if cfg.llff is not None:
+            posed, record = pose_import.read_llff(cfg.llff, cfg.images, names)
+        else:
+            posed, record = pose_import.read_transforms(cfg.transforms, cfg.images, names)
+    device = pycolmap.Device.cuda if cfg.device == "cuda" or (cfg.device == "auto" and pycolmap.has_cuda) \
+        else pycolmap.Device.cpu
+    pycolmap.logging.minloglevel = 0 if verbosity() >= 2 else 3
+    with ctx.timed("triangulate"):
+        rec, choice = pose_import.triangulate(posed, cfg.images, ctx.staging, sfm_options(cfg), device, cfg.seed)
+    if rec.num_points3D() == 0:
+        raise UserError("no 3-D points could be triangulated with the imported poses (do they belong to "
+                        "these images?)", cfg.llff or cfg.transforms)
+    model_dir = ctx.staging / ".imported"
+    model_dir.mkdir()
+    rec.write(str(model_dir))
+    report = colmap_io.model_statistics(rec, names)
+    report["poses"] = record
+    report["matcher"] = choice
+    with ctx.timed("copy" if colmap_io.is_pinhole(rec) else "undistort"):
+        if colmap_io.is_pinhole(rec):
+            colmap_io.copy_pinhole(rec, cfg.images, ctx.staging)
+        else:
+            colmap_io.undistort(model_dir, cfg.images, ctx.staging)
+    shutil.rmtree(model_dir)
     report["normalization"] = colmap_io.normalization(ctx.staging / "sparse")
     return report
 
