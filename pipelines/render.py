@@ -175,7 +175,8 @@ def _render_all(cfg: RenderConfig, run_dir: Path, device: torch.device, ctx: Sta
             # Gaussian PLY has not: the Gaussians' centres with their degree-0 colour go beside it.
             from .io.ply import sh_dc_to_rgb, write_point_ply
 
-            write_point_ply(ctx.staging / "points3D.ply", ply.means, sh_dc_to_rgb(ply.sh_dc))
+            write_point_ply(ctx.staging / "points3D.ply", ply.means,
+                            encode(np.clip(sh_dc_to_rgb(ply.sh_dc), 0.0, 1.0), dataset.encoding))
             ctx.outputs["points3D"] = points = "points3D.ply"
         write_nerfstudio(ctx.staging / "transforms.json", Path(cfg.work), Path(cfg.work) / "render" / cfg.run_name,
                          dataset, points, "point_cloud.ply" if ply is not None else None)
