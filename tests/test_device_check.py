@@ -42,15 +42,16 @@ def _wheel_list() -> tuple[dict[str, str], set[str]]:
 def test_the_wheel_list_is_what_the_device_image_lacks():
     """Every runtime dependency of the project (and the cuda extra) is either in the device image or pinned in
     the list, except open3d (seed runs at `prepare` time), OpenCV's contrib build (the image's
-    opencv-python-headless is the same cv2 for what the code calls) and viser (the viewer does not run in the
-    device check, and nothing else imports it)."""
+    opencv-python-headless is the same cv2 for what the code calls), viser (the viewer does not run in the
+    device check, and nothing else imports it) and rawpy (RAW photos are developed by calibrate, which the
+    device check does not run; pipelines/io/raw.py imports it inside its decoder only)."""
     from packaging.requirements import Requirement
 
     project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
     needed = {_norm(Requirement(r).name) for r in project["dependencies"] + project["optional-dependencies"]["cuda"]}
     pins, image = _wheel_list()
     assert image and pins
-    left_here = {"open3d", "open3d-cpu", "opencv-contrib-python-headless", "viser"}
+    left_here = {"open3d", "open3d-cpu", "opencv-contrib-python-headless", "viser", "rawpy"}
     assert needed - image - left_here == set(pins)
     assert "opencv-python-headless" in image  # what stands in for the contrib build there
     source = b"".join(p.read_bytes() for p in REPO.glob("pipelines/**/*.py"))
@@ -58,6 +59,10 @@ def test_the_wheel_list_is_what_the_device_image_lacks():
     importers = sorted(p.relative_to(REPO).as_posix() for p in REPO.glob("pipelines/**/*.py")
                        if b"import viser" in p.read_bytes() or b"from viser" in p.read_bytes())
     assert importers == ["pipelines/view.py"]
+    raw_importers = sorted(p.relative_to(REPO).as_posix() for p in REPO.glob("pipelines/**/*.py")
+                           if b"import rawpy" in p.read_bytes())
+    assert raw_importers == ["pipelines/io/raw.py"]
+    assert b"\nimport rawpy" not in (REPO / "pipelines/io/raw.py").read_bytes()  # not at module level
 
 
 def _pypi_reachable() -> bool:
