@@ -71,7 +71,7 @@ demo: setup
 		--max-steps $(DEMO_STEPS) --frames $(DEMO_FRAMES)
 
 test: setup browser-deps
-	$(BIN)/python -m pytest -q -p no:cacheprovider -n 2 --dist loadfile tests
+	$(BIN)/python -m pytest -q -p no:cacheprovider -n 2 --dist loadfile --durations=10 tests
 
 # CPU benchmarks; benchmarks/bench_cuda.py (CUDA vs CPU) needs a GPU and gsplat, run it by hand there.
 bench: setup

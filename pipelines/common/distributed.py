@@ -204,6 +204,36 @@ def strip_option(argv: list[str], name: str, takes_value: bool = True) -> list[s
     return out
 
 
+SHUTDOWN_TIMEOUT_S = 10  # seconds from the launcher's stop signal to its SIGKILL (see launch)
+
+
+def _stop_workers_within_the_shutdown_timeout(seconds: int) -> None:
+    """torch's launcher waits between its stop signal and SIGKILL for ``--shutdown-timeout`` only at the very
+    end of a run: after a rank fails it first closes the others twice with a hard-coded 30 s (torch 2.13:
+    ``SubprocessContext._poll`` calls ``close()`` with its default, ``LocalElasticAgent._stop_workers`` calls
+    ``_shutdown()`` with its default), which a hung rank always runs out. Those two calls get ``seconds``
+    too; calls that name a timeout keep it, and a torch without these names is left as it is."""
+    from torch.distributed.elastic.agent.server.local_elastic_agent import LocalElasticAgent
+    from torch.distributed.elastic.multiprocessing.api import PContext
+
+    if getattr(PContext, "_scatter_recon_timeout", None) is not None:
+        PContext._scatter_recon_timeout = LocalElasticAgent._scatter_recon_timeout = seconds
+        return
+    if not (hasattr(PContext, "close") and hasattr(LocalElasticAgent, "_shutdown")):
+        return
+    close = PContext.close
+
+    def close_within(self, death_sig=None, timeout=None) -> None:
+        close(self, death_sig, PContext._scatter_recon_timeout if timeout is None else timeout)
+
+    def stop_workers(self, worker_group) -> None:
+        self._shutdown(timeout=LocalElasticAgent._scatter_recon_timeout)
+
+    PContext.close = close_within
+    LocalElasticAgent._stop_workers = stop_workers
+    PContext._scatter_recon_timeout = LocalElasticAgent._scatter_recon_timeout = seconds
+
+
 def launch(nprocs: int, argv: list[str], *, what: str = "train") -> None:
     """Run ``python -m scattercli ARGV`` as ``nprocs`` ranks on this machine with torchrun's own elastic
     launcher (standalone rendezvous on a free local port, no restarts). A rank that fails stops the others;
@@ -214,13 +244,18 @@ def launch(nprocs: int, argv: list[str], *, what: str = "train") -> None:
     from torch.distributed.elastic.multiprocessing.errors import ChildFailedError
     from torch.distributed.run import get_args_parser, run as torchrun
 
+    # How long the launcher waits between its SIGTERM (or SIGINT) to the ranks and a SIGKILL: a rank stopped by
+    # Ctrl-C writes its checkpoint in that time; a hung rank never answers, and the others have already
+    # exited, so the whole wait is dead time (torch's default is 30 s). TORCH_ELASTIC_SHUTDOWN_TIMEOUT wins.
+    shutdown = os.environ.get("TORCH_ELASTIC_SHUTDOWN_TIMEOUT", str(SHUTDOWN_TIMEOUT_S))
     args = get_args_parser().parse_args(
         ["--standalone", "--nnodes", "1", "--nproc-per-node", str(nprocs), "--max-restarts", "0",
-         "--monitor-interval", "0.5", "-m", "scattercli", *argv])
+         "--monitor-interval", "0.5", "--shutdown-timeout", shutdown, "-m", "scattercli", *argv])
     # torchrun's agent logs each start and stop, and a failure as a table; the one line below says it
     for name in list(logging.root.manager.loggerDict):
         if name.startswith("torch.distributed"):
             logging.getLogger(name).setLevel(logging.CRITICAL)
+    _stop_workers_within_the_shutdown_timeout(int(shutdown))
     try:
         torchrun(args)
     except ChildFailedError as exc:
