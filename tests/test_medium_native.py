@@ -21,10 +21,11 @@ FWD_RTOL, FWD_ATOL, GRAD_RTOL = 1e-5, 1e-6, 1e-4
 
 
 def _field(kind: str, resolution: int = 6, seed: int = 0, dtype=torch.float32, kernel: str = "native",
-           height_rate: float = 0.3) -> MediumField:
+           height_rate: float = 0.3, init: MediumInit = INIT, **options) -> MediumField:
+    """A field with random grid values and global scales away from their start (``options``: MediumField's)."""
     g = torch.Generator().manual_seed(seed)
-    field = MediumField(kind, (0.1, -0.2, 0.3), (1.0, 1.5, 0.8), resolution, 0.5, INIT, dtype=dtype,
-                        up=(0.2, 0.1, 1.0), kernel=kernel)
+    field = MediumField(kind, (0.1, -0.2, 0.3), (1.0, 1.5, 0.8), resolution, 0.5, init, dtype=dtype,
+                        up=(0.2, 0.1, 1.0), kernel=kernel, **options)
     with torch.no_grad():
         grid = field.params["grid"]
         grid.add_((torch.randn(grid.shape, generator=g) * 0.5).to(dtype))

@@ -20,6 +20,7 @@ import torch
 from pipelines.model.medium import MediumField, MediumInit, hg_phase, light_path_length
 
 from .test_medium_native import (FWD_ATOL, FWD_RTOL, INIT, _assert_grads_close, _grads, _integrate_loss, _rays)
+from .test_medium_native import _field as _native_field
 
 KAPPA = (0.7, 1.3, 2.0)
 W, G = 0.4, 0.6
@@ -34,19 +35,9 @@ OPTIONS = {  # name -> MediumField keyword arguments
 def _field(kind: str = "fog", seed: int = 0, dtype=torch.float32, kernel: str = "native", height_rate: float = 0.3,
            resolution: int = 6, **options) -> MediumField:
     """test_medium_native's random field, with the options and their values away from neutral."""
-    g = torch.Generator().manual_seed(seed)
     init = MediumInit(airlight=INIT.airlight, sigma=INIT.sigma, sigma_back=INIT.sigma_back if kind == "water" else None,
                       veil_ratio=KAPPA, phase_weight=W, phase_g=G)
-    field = MediumField(kind, (0.1, -0.2, 0.3), (1.0, 1.5, 0.8), resolution, 0.5, init, dtype=dtype,
-                        up=(0.2, 0.1, 1.0), kernel=kernel, **options)
-    with torch.no_grad():
-        grid = field.params["grid"]
-        grid.add_((torch.randn(grid.shape, generator=g) * 0.5).to(dtype))
-        field.params["height_rate"].fill_(height_rate)
-        field.params["sun_dir"].copy_(torch.tensor([0.3, -0.5, 0.8], dtype=dtype))
-        field.params["log_sigma_scale"].add_((torch.randn(field.params["log_sigma_scale"].shape, generator=g)
-                                              * 0.2).to(dtype))
-    return field
+    return _native_field(kind, resolution, seed, dtype, kernel, height_rate, init, **options)
 
 
 def _twin64(field: MediumField) -> MediumField:
