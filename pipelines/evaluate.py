@@ -48,8 +48,8 @@ import torch
 from .common.console import info, warn
 from .common.errors import UserError
 from .common.stage import StageContext, run_stage
-from .io.encoding import decode, encode
 from .common.workspace import default_gt_dir
+from .io.encoding import decode, encode
 
 PSNR_CAP = 100.0  # dB: the PSNR of an MSE of 1e-10 and below
 SEEN_TRANSMISSION = 0.3  # gt_clean_psnr_seen: the surfaces whose true transmission exceeds this

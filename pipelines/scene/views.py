@@ -22,8 +22,8 @@ class DeviceImages:
     """The dataset's photos as float32 tensors on the training device, read when a step needs them (the
     dataset's LazyImages decides what stays in memory on the host). On CUDA the 8-bit pixels of the photos used
     so far also stay on the GPU, least recently used first out, within ``cache_bytes``: a step then uploads
-    nothing, and the conversion to float happens there (the same numbers: one correctly rounded division, or the same decode
-table's lookup for sRGB photos)."""
+    nothing, and the conversion to float happens there (the same numbers: one correctly rounded division, or
+    the same decode table's lookup for sRGB photos)."""
 
     def __init__(self, images, device: torch.device, cache_bytes: int = 0, keep_on_device: bool | None = None):
         self.images, self.device = images, device
