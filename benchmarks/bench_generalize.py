@@ -272,8 +272,10 @@ def medium_against_truth(learned: dict, scene: Path) -> dict[str, object]:
     config = json.loads((scene / "metadata.json").read_text()).get("config", {})
     out: dict[str, object] = {}
     sun_true = (truth.get("lights") or {}).get("sun_dir") or truth.get("sun_dir") or config.get("sun_dir")
+    sun_colour = (truth.get("lights") or {}).get("sun_color") or truth.get("sun_color") or config.get("sun_color")
+    no_sun = truth.get("sun_scatter") == 0 or (sun_colour is not None and not any(sun_colour))
     sun = learned.get("sun_direction")
-    if sun and sun_true:
+    if sun and sun_true and not no_sun:  # a scene without a sun has no direction to find
         dot = sum(a * b for a, b in zip(sun, sun_true)) / (math.dist(sun, [0, 0, 0]) * math.dist(sun_true, [0, 0, 0]))
         out["sun_dir_err_deg"] = round(math.degrees(math.acos(max(-1.0, min(1.0, dot)))), 1)
     phase = learned.get("phase") or {}

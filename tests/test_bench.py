@@ -378,7 +378,7 @@ def test_generalize_judges_each_family_on_its_own_and_the_seen_surfaces_against_
     assert out["goals"]["test_psnr_within_0.3"] is False  # mi-fog-light lost 0.5 dB on the photos
 
 
-def test_generalize_reports_the_learned_medium_against_the_truth_per_encoding():
+def test_generalize_reports_the_learned_medium_against_the_truth_per_encoding(tmp_path: Path):
     """Issue 41: each medium run's line says how far the learned sun is from the true one (degrees), its phase
     against the true g, the airlight, extinction and height falloff beside the truth; and the summaries are
     per family, kind and encoding."""
@@ -392,6 +392,12 @@ def test_generalize_reports_the_learned_medium_against_the_truth_per_encoding():
     assert got["sigma_true"] == 0.06 and got["airlight_true"] == [0.72, 0.75, 0.8]
     same = bench.medium_against_truth({**sideways, "sun_direction": [0.6, 1.2, 1.5]}, scene)
     assert same["sun_dir_err_deg"] == pytest.approx(0.0, abs=0.05)
+    sunless = tmp_path / "sunless"  # the same scene without the sun's in-scatter: no direction to score
+    (sunless / "gt").mkdir(parents=True)
+    truth = json.loads((scene / "gt" / "medium.json").read_text())
+    (sunless / "gt" / "medium.json").write_text(json.dumps({**truth, "sun_scatter": 0.0}))
+    (sunless / "metadata.json").write_text((scene / "metadata.json").read_text())
+    assert "sun_dir_err_deg" not in bench.medium_against_truth(sideways, sunless)
 
     def row(clean: float) -> dict:
         return {"test_psnr": 30.0, "clean_surfaces": clean, "absrel": 0.1, "step_ms": 10.0}
