@@ -37,8 +37,9 @@ def _field(kind: str, resolution: int = 6, seed: int = 0, dtype=torch.float32, k
 
 
 def _twin64(field: MediumField) -> MediumField:
+    """The same field (parameters, box, options) in float64 on the torch twin."""
     twin = MediumField(field.kind, (0, 0, 0), (1, 1, 1), field.resolution, field.sigma_unit, INIT,
-                       dtype=torch.float64, kernel="torch")
+                       dtype=torch.float64, kernel="torch", veil_ratio=field.veil, phase=field.phase, light=field.light)
     state = field.state_dict()
     state["params"] = {k: v.double() for k, v in state["params"].items()}
     twin.load_state_dict(state)
@@ -99,8 +100,9 @@ def _compare_integrate(field: MediumField, origins, dirs, t_nodes, seed: int = 1
     for name in ("trans_direct", "trans_back", "scatter"):
         a, b = getattr(native, name).detach().double(), getattr(ref, name).detach()
         torch.testing.assert_close(a, b, rtol=FWD_RTOL, atol=FWD_ATOL, msg=name)
-    _assert_grads_close(_grads(field), _grads(twin))
-    return native, ref
+    twin_grads = _grads(twin)
+    _assert_grads_close(_grads(field), twin_grads)
+    return native, ref, twin_grads
 
 
 @pytest.mark.parametrize("kind", ["fog", "water"])
@@ -108,7 +110,7 @@ def test_integrate_matches_the_twin_forward_and_backward(kind):
     field = _field(kind)
     assert field.native()
     origins, dirs, t = _rays(40, 13, seed=2, far=8.0)  # far enough that most rays leave the box (contraction)
-    native, _ = _compare_integrate(field, origins, dirs, t)
+    native, _, _ = _compare_integrate(field, origins, dirs, t)
     assert torch.all(native.trans_back[:, 0] == 1) and torch.all(native.scatter[:, 0] == 0)
     outside = (((origins + t[:, -1:] * dirs) - field.box_center).abs() / field.box_half).amax(-1) > 1
     assert int(outside.sum()) > 10  # the case covers the contracted far field

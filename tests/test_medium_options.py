@@ -20,6 +20,7 @@ import torch
 from pipelines.model.medium import MediumField, MediumInit, hg_phase, light_path_length
 
 from .test_medium_native import (FWD_ATOL, FWD_RTOL, INIT, _assert_grads_close, _grads, _integrate_loss, _rays)
+from .test_medium_native import _compare_integrate, _twin64
 from .test_medium_native import _field as _native_field
 
 KAPPA = (0.7, 1.3, 2.0)
@@ -40,16 +41,6 @@ def _field(kind: str = "fog", seed: int = 0, dtype=torch.float32, kernel: str = 
     return _native_field(kind, resolution, seed, dtype, kernel, height_rate, init, **options)
 
 
-def _twin64(field: MediumField) -> MediumField:
-    twin = MediumField(field.kind, (0, 0, 0), (1, 1, 1), field.resolution, field.sigma_unit, INIT,
-                       dtype=torch.float64, kernel="torch", veil_ratio=field.veil, phase=field.phase, light=field.light)
-    state = field.state_dict()
-    state["params"] = {k: v.double() for k, v in state["params"].items()}
-    twin.load_state_dict(state)
-    twin.box_center, twin.box_half, twin.up = (t.double() for t in (field.box_center, field.box_half, field.up))
-    return twin
-
-
 # ---------------------------------------------------------------- native against the twin
 
 
@@ -60,23 +51,12 @@ def test_integrate_with_the_options_matches_the_twin(kind, option):
     field = _field(kind, **options)
     assert field.native()
     origins, dirs, t = _rays(40, 13, seed=2, far=8.0)
-    g = torch.Generator().manual_seed(1)
-    weights = [torch.randn(t.shape + (3,), generator=g) for _ in range(3)]
-    native = field.integrate(origins, dirs, t)
-    _integrate_loss(native, weights).backward()
-    twin = _twin64(field)
-    ref = twin.integrate(origins.double(), dirs.double(), t.double())
-    _integrate_loss(ref, [w.double() for w in weights]).backward()
-    for name in ("trans_direct", "trans_back", "scatter"):
-        torch.testing.assert_close(getattr(native, name).detach().double(), getattr(ref, name).detach(),
-                                   rtol=FWD_RTOL, atol=FWD_ATOL, msg=name)
-    grads = _grads(twin)
-    # the options' own parameters get a gradient (and _assert_grads_close checks every one is non-zero)
+    native, ref, grads = _compare_integrate(field, origins, dirs, t)  # forward, and every gradient non-zero
+    # the options' own parameters get a gradient
     for name, param in (("log_veil_ratio", "veil_ratio"), ("phase_weight_logit", "phase"), ("phase_g_raw", "phase")):
         assert (name in grads) == (param in options), name
     if "light" in options:  # τ_l makes the in-scatter depend on σ_D and on the height rate through ℓ too
         assert "height_rate" in grads
-    _assert_grads_close(_grads(field), grads)
     if option == "veil":  # κ ≠ 1: the veil and the direct signal attenuate apart
         assert float((native.trans_back - native.trans_direct).detach().abs().max()) > 1e-2
 
