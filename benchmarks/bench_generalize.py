@@ -159,8 +159,11 @@ ENCODINGS = ("linear", "srgb")
 
 
 def scene_encoding(scene: Path) -> str:
-    """The encoding a scene's files hold its light in (its metadata.json; synth scenes from before: linear)."""
-    return json.loads((scene / "metadata.json").read_text()).get("encoding", "linear")
+    """The encoding a scene's files hold its light in (`dataset.read_encoding` of its metadata.json)."""
+    sys.path.insert(0, str(REPO))
+    from pipelines.scene.dataset import read_encoding
+
+    return read_encoding(scene)[0]
 
 
 def make_scene(cache: Path, name: str, mode: str, more: dict[str, object] | None = None,

@@ -36,11 +36,10 @@ from .common import atomic
 from .common.console import console, info, progress, warn
 from .common.errors import UserError
 from .common.stage import StageContext, run_stage
-from .io.encoding import ENCODINGS
 from .io.images import check_images, list_images
 from .scene import colmap as colmap_io
 from .scene import captures, mapper, sfm
-from .scene.dataset import SCENE_RECORD
+from .scene.dataset import SCENE_RECORD, choose_encoding
 
 MATCHERS = ("auto", "exhaustive", "sequential")
 OVERLAY_MODES = ("auto", "off")
@@ -84,19 +83,11 @@ class CalibrateConfig:
 
 
 def resolve_encoding(cfg: CalibrateConfig, kind: str = "folder") -> tuple[str, str]:
-    """(encoding, why) for ``cfg.encoding``: as given, or for ``auto`` what the scene beside the images says
-    (a video's frames and developed RAW photos are sRGB: `captures` writes them so)."""
-    from .scene.dataset import read_encoding
-
-    if cfg.encoding != "auto":
-        return cfg.encoding, "--encoding"
-    if kind in ("video", "raw"):
+    """(encoding, why) for ``cfg.encoding`` (`dataset.choose_encoding`); with ``auto`` a video's frames and
+    developed RAW photos are sRGB, as `captures` writes them."""
+    if cfg.encoding == "auto" and kind in ("video", "raw"):
         return "srgb", f"{kind}: its frames are written sRGB-encoded"
-    try:
-        return read_encoding(Path(cfg.images).parent)
-    except UserError as exc:
-        warn(f"{exc}; taking the photos as sRGB")
-        return "srgb", "default for photos"
+    return choose_encoding(cfg.encoding, cfg.images)
 
 
 def run(cfg: CalibrateConfig) -> Path:
@@ -145,8 +136,8 @@ def run(cfg: CalibrateConfig) -> Path:
 
 
 def _validate(cfg: CalibrateConfig) -> None:
-    if cfg.encoding not in ("auto", *ENCODINGS):
-        raise UserError(f"unknown encoding {cfg.encoding!r}; choose auto, {', '.join(ENCODINGS)}")
+    if cfg.encoding != "auto":
+        choose_encoding(cfg.encoding, cfg.images)  # an unknown one is refused before any work
     given = [flag for flag, value in (("--colmap", cfg.colmap), ("--llff", cfg.llff),
                                       ("--transforms", cfg.transforms)) if value is not None]
     if len(given) > 1:

@@ -25,9 +25,9 @@ from .common.console import info, progress, warn
 from .common.errors import UserError
 from .common.media import MEDIA
 from .common.stage import StageContext, run_stage
-from .io.encoding import ENCODINGS, decode_table, encode
+from .io.encoding import decode_table, encode
 from .io.images import IMAGE_SUFFIXES, check_images, list_images, read_image
-from .scene.dataset import read_encoding
+from .scene.dataset import choose_encoding
 
 
 
@@ -48,10 +48,8 @@ def run(cfg: DehazeConfig) -> Path:
         raise UserError(f"unknown medium {cfg.medium!r}; choose fog or water")
     if not 0.0 < cfg.t_min < 1.0:
         raise UserError(f"--t-min must be in (0, 1), got {cfg.t_min}")
-    if cfg.encoding not in ("auto", *ENCODINGS):
-        raise UserError(f"unknown encoding {cfg.encoding!r}; choose auto, {', '.join(ENCODINGS)}")
     folder, names = _inputs(Path(cfg.images))
-    encoding = cfg.encoding if cfg.encoding != "auto" else read_encoding(folder.parent)[0]
+    encoding, _ = choose_encoding(cfg.encoding, folder)
     stems: dict[str, str] = {}
     for name in names:
         other = stems.setdefault(Path(name).stem, name)

@@ -85,9 +85,7 @@ def load_sfm_points(sparse_dir: Path, min_track_length: int = 2, encoding: str =
     if len(pts) < 4:
         raise UserError(f"only {len(pts)} SfM points with track length ≥ {min_track_length}; too few to seed", sparse_dir)
     xyz = np.array([p.xyz for p in pts], dtype=np.float64)
-    rgb = np.array([p.color for p in pts], dtype=np.float64) / 255.0
-    if encoding != "linear":
-        rgb = encodings.decode_table(encoding).astype(np.float64)[np.array([p.color for p in pts], np.uint8)]
+    rgb = encodings.decode_8bit(np.array([p.color for p in pts]), encoding)
     centers = np.array(list(colmap_io.camera_centers(rec).values()))
     radius = colmap_io.scene_normalization(centers)["radius"]
     return xyz, rgb, centers, radius

@@ -87,6 +87,15 @@ def decode_table(encoding: str) -> np.ndarray:
     return codes if check(encoding) == "linear" else srgb_decode(codes.astype(np.float64)).astype(np.float32)
 
 
+def decode_8bit(values, encoding: str) -> np.ndarray:
+    """8-bit file values (any shape) -> float64 linear light under ``encoding``: ``values / 255`` for
+    ``linear``, the decode table's entries for ``srgb`` (the colours of SfM points, as the photos decode)."""
+    values = np.asarray(values)
+    if check(encoding) == "linear":
+        return values.astype(np.float64) / 255.0
+    return decode_table(encoding).astype(np.float64)[values.astype(np.uint8)]
+
+
 def to_uint8(linear: np.ndarray, encoding: str) -> np.ndarray:
     """Linear light [.., 3] -> the 8-bit file values under ``encoding`` (rounded, clipped to [0, 255], NaN 0)."""
     from .maps import to_uint8 as quantize

@@ -106,8 +106,10 @@ def write_point_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> Path:
     properties open3d and nerfstudio read as points and colours."""
     from plyfile import PlyData, PlyElement
 
+    from .maps import to_uint8
+
     xyz = np.asarray(xyz, np.float32).reshape(-1, 3)
-    colours = np.clip(np.round(np.asarray(rgb, np.float64).reshape(-1, 3) * 255.0), 0, 255).astype(np.uint8)
+    colours = to_uint8(np.asarray(rgb, np.float64).reshape(-1, 3))
     vertex = np.empty(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
                                        ("red", "u1"), ("green", "u1"), ("blue", "u1")])
     for i, name in enumerate(("x", "y", "z")):

@@ -53,9 +53,8 @@ def developed_name(raw_name: str) -> str:
 def develop(folder: Path, names: list[str], out: Path, progress=None) -> list[str]:
     """Write each RAW photo of ``folder`` as ``out/<stem>.png``: 8-bit, sRGB-encoded linear light. Returns the
     PNG names; two RAW files with one stem are a UserError."""
-    import cv2
-
     from .encoding import to_uint8
+    from .maps import write_png
 
     stems: dict[str, str] = {}
     for name in names:
@@ -65,11 +64,7 @@ def develop(folder: Path, names: list[str], out: Path, progress=None) -> list[st
         stems[png] = name
     written = []
     for name in names:
-        encoded = to_uint8(read_linear(Path(folder) / name), ENCODING)
-        ok, data = cv2.imencode(".png", np.ascontiguousarray(encoded[:, :, ::-1]))
-        if not ok:
-            raise UserError("the developed image could not be encoded as PNG", Path(folder) / name)
-        (Path(out) / developed_name(name)).write_bytes(data.tobytes())
+        write_png(Path(out) / developed_name(name), to_uint8(read_linear(Path(folder) / name), ENCODING))
         written.append(developed_name(name))
         if progress is not None:
             progress()

@@ -134,6 +134,23 @@ def read_encoding(root: Path) -> tuple[str, str]:
     return value, str(path)
 
 
+def choose_encoding(given: str, images: Path) -> tuple[str, str]:
+    """(encoding, why) for an ``--encoding`` option of ``images`` (a folder of photos): srgb or linear as given,
+    or for ``auto`` what the scene record beside the folder says (`read_encoding` of its parent; one that
+    cannot be read is warned about and the photos taken as sRGB). A UserError for any other value."""
+    from ..common.console import warn
+
+    if given not in ("auto", *encodings.ENCODINGS):
+        raise UserError(f"unknown encoding {given!r}; choose auto, {', '.join(encodings.ENCODINGS)}")
+    if given != "auto":
+        return given, "--encoding"
+    try:
+        return read_encoding(Path(images).parent)
+    except UserError as exc:
+        warn(f"{exc}; taking the photos as sRGB")
+        return "srgb", "default for photos"
+
+
 class LazyImages(Sequence):
     """The views' photos as float32 [H, W, 3] in [0, 1], read and downscaled when first asked for, and decoded
     to linear light under ``encoding`` (an 8-bit table lookup; ``linear``: value / 255).
@@ -145,7 +162,8 @@ class LazyImages(Sequence):
     def __init__(self, paths: list[Path], views: list, downscale: int, cache_bytes: int, encoding: str = "linear"):
         self.paths, self.views, self.downscale = paths, views, downscale
         self.encoding = encodings.check(encoding)
-        self.table = encodings.decode_table(encoding)  # float32 [256]: 8-bit value -> linear light
+        # float32 [256]: 8-bit value -> linear light (for linear, value / 255 bit for bit)
+        self.table = encodings.decode_table(encoding)
         self.cache_bytes = max(0, int(cache_bytes))
         self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
         self._held = 0
@@ -157,8 +175,6 @@ class LazyImages(Sequence):
     def __getitem__(self, i):
         if isinstance(i, slice):
             return [self[k] for k in range(*i.indices(len(self)))]
-        if self.encoding == "linear":
-            return self.raw(i).astype(np.float32) / 255.0
         return self.table[self.raw(i)]
 
     def raw(self, i: int) -> np.ndarray:
@@ -182,8 +198,6 @@ class LazyImages(Sequence):
     def pixels(self, i: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """Photo ``i``'s colours [P, 3] at integer (row, col), as ``self[i][rows, cols]`` without converting the
         whole photo."""
-        if self.encoding == "linear":
-            return self.raw(i)[rows, cols].astype(np.float32) / 255.0
         return self.table[self.raw(i)[rows, cols]]
 
     @property
@@ -229,7 +243,6 @@ def read_tracks(rec, index_of_image: dict[int, int], downscale: int = 1, encodin
     """The SfM points of a COLMAP reconstruction as tracks, in the order of their point ids; a track keeps
     the elements whose image is in ``index_of_image`` (image id -> view index), pixels divided by
     ``downscale``, and a point with none of them is left out. Colours are decoded to linear light."""
-    table = encodings.decode_table(encoding).astype(np.float64)
     tracks = []
     for point_id in sorted(rec.points3D):
         point = rec.points3D[point_id]
@@ -239,9 +252,7 @@ def read_tracks(rec, index_of_image: dict[int, int], downscale: int = 1, encodin
                 idx.append(index_of_image[el.image_id])
                 pix.append(np.asarray(rec.images[el.image_id].points2D[el.point2D_idx].xy, np.float64) / downscale)
         if idx:
-            colour = (np.asarray(point.color, np.float64) / 255.0 if encoding == "linear"
-                      else table[np.asarray(point.color, np.uint8)])
-            tracks.append(Track(np.asarray(point.xyz, np.float64), colour,
+            tracks.append(Track(np.asarray(point.xyz, np.float64), encodings.decode_8bit(point.color, encoding),
                                 np.asarray(idx, np.int64), np.asarray(pix, np.float64), int(point_id)))
     return tracks
 
